@@ -113,6 +113,36 @@ def _road_quick(xs_sorted, order, coef, left, right, sh_q, v_q):
     return hr, le, ri
 
 
+@njit(cache=True)
+def _blind_edges(road, v, o_v, o_h):
+    """Per scan, the innermost road points on either side of the scanner
+    (the profile scanner's blind sector lies between them); where a side
+    holds no road point, the scanner's height off its lateral."""
+    S, B = road.shape
+    lo = np.empty(S)
+    hi = np.empty(S)
+    for r in range(S):
+        a = -np.inf
+        b = np.inf
+        for j in range(B):
+            if road[r, j]:
+                x = v[r, j]
+                if x < o_v[r] and x > a:
+                    a = x
+                elif x > o_v[r] and x < b:
+                    b = x
+        lo[r] = a if a > -np.inf else o_v[r] - o_h[r]
+        hi[r] = b if b < np.inf else o_v[r] + o_h[r]
+    return lo, hi
+
+
+def _role_of(session, sid):
+    try:
+        return session.sensor(sid).role or "detail"
+    except Exception:      # sessions built in tests without the sensor
+        return "detail"
+
+
 def _near(pk, ov, i, rs, rv):
     """The points ``pk`` within the box (rs, rv) around point ``i`` (a
     superset of local_fit's ellipse there), in their order: a single-place
@@ -214,7 +244,8 @@ class Analyser:
             self.roles[sid] = role
         return self.sensors.index(sid)
 
-    def add_chunk(self, clouds: dict[str, SensorCloud], t_core: tuple[float, float] | None = None):
+    def add_chunk(self, clouds: dict[str, SensorCloud], t_core: tuple[float, float] | None = None,
+                  scans: dict | None = None):
         """Classify one time chunk and record its core scans.
 
         Parameters
@@ -222,13 +253,23 @@ class Analyser:
         clouds : dict sensor id -> SensorCloud
             One chunk of every scanner (survey frame).  ``cls`` is set in
             place: 1 road, 2 overhead, 3 lane marking, 4 noise, 0 other.
+            Scans without any echo may be left out of a cloud (and a cloud
+            without any scan left out) when ``scans`` lists them.
         t_core : (t0, t1), optional
             Host-time window of this chunk without its overlap margin: only
             scans whose beam-0 time lies in ``[t0, t1)`` are recorded.
+        scans : dict sensor id -> (t0, origin), optional
+            Every scan of the chunk's core per scanner, also those left out
+            of ``clouds``: beam-0 host times (S,) and sensor origins (S, 3)
+            in the survey frame, for the coverage statistics.  Without it the
+            scans of ``clouds`` are counted.
         """
         o = self.o
         prof = [c for c in clouds.values() if c.role == "profile"]
         if not prof:
+            if scans:       # a chunk where no scanner saw anything: coverage only
+                self._add_coverage(clouds, t_core, scans)
+                return
             where = getattr(self.session, "manifest", "session")
             raise ConfigError(f"{where}: clearance analysis needs a scanner with role 'profile'")
         P = prof[0]
@@ -241,21 +282,23 @@ class Analyser:
             return (t0 >= t_core[0]) & (t0 < t_core[1])
 
         # ---- profile scanner: road, lines ------------------------------
-        _, sh, v, h = _road.cloud_path_coords(fr, P, with_s=False)
+        # path coordinates of the usable beams only, then the (S, B) layout
+        # the per-scan road and line stages walk
+        S, B = P.shape
+        p_ri, p_bi, p_sh, p_v, p_h, p_scan_s = _road.flat_path_coords(fr, P)
+        sh = np.full((S, B), np.nan)
+        v = np.full((S, B), np.nan)
+        h = np.full((S, B), np.nan)
+        sh[p_ri, p_bi] = p_sh
+        v[p_ri, p_bi] = p_v
+        h[p_ri, p_bi] = p_h
         t0 = P.t[:, 0]
         o_sh, o_v, o_h = fr.project_h(P.origin, fr.chainage_at(t0))
         o_s = fr.project(P.origin, fr.chainage_at(t0))
         fit = _road.classify_road(v, h, o_h, P.usable, origin_v=o_v)
         _road.mark_road(P, fit)
         road = fit.road
-        # blind sector: between the innermost road points on either side
-        with np.errstate(all="ignore"):
-            vr = np.where(road & (v < o_v[:, None]), v, np.nan)
-            vl = np.where(road & (v > o_v[:, None]), v, np.nan)
-            blind_lo = np.nanmax(vr, axis=1)
-            blind_hi = np.nanmin(vl, axis=1)
-        blind_lo = np.where(np.isfinite(blind_lo), blind_lo, o_v - o_h)
-        blind_hi = np.where(np.isfinite(blind_hi), blind_hi, o_v + o_h)
+        blind_lo, blind_hi = _blind_edges(road, v, o_v, o_h)
         cand, marking = _lanes.line_candidates(v, sh, P.remission, road, rvr=o["rvr"],
                                                max_width_m=o["line_max_width_m"])
         P.cls[marking] = CLS_MARKING
@@ -272,70 +315,85 @@ class Analyser:
         cm = core[cand["scan"]]
         self.ln.add(xs=rowmap[cand["scan"][cm]], v=cand["v"][cm], sh=cand["sh"][cm],
                     width=cand["width"][cm])
-        rr = road & core[:, None]
-        self.rd.add(sh=sh[rr], v=v[rr], h=h[rr])
+        rr = road[p_ri, p_bi] & core[p_ri]
+        self.rd.add(sh=p_sh[rr], v=p_v[rr], h=p_h[rr])
         self.sig_road.append(fit.sigma[core])
 
         # road profile per profile scan, for the quick height above road
-        xs_sh = o_sh
-
-        def road_quick(sh_q, v_q):
-            shape = sh_q.shape
-            hr, le, ri = _road_quick(xs_sh_sorted, order, np.ascontiguousarray(fit.coef, float),
-                                     np.asarray(fit.left, float), np.asarray(fit.right, float),
-                                     np.ascontiguousarray(sh_q, float).reshape(-1),
-                                     np.ascontiguousarray(v_q, float).reshape(-1))
-            return hr.reshape(shape), le.reshape(shape), ri.reshape(shape)
-
-        order = np.argsort(xs_sh, kind="stable")
-        xs_sh_sorted = xs_sh[order]
+        order = np.argsort(o_sh, kind="stable")
         good_fit = np.isfinite(fit.left)
         if good_fit.any():
             order = order[good_fit[order]]
-            xs_sh_sorted = xs_sh[order]
+        xs_sh_sorted = np.ascontiguousarray(o_sh[order])
+        coef = np.ascontiguousarray(fit.coef, float)
+        f_left = np.asarray(fit.left, float)
+        f_right = np.asarray(fit.right, float)
 
         # ---- every scanner: overhead points -----------------------------
+        self._add_coverage(clouds, t_core, scans)
         for sid, c in clouds.items():
-            if c is P:
-                csh, cv, ch = sh, v, h
-            else:
-                _, csh, cv, ch = _road.cloud_path_coords(fr, c, with_s=False)
             role = c.role
             k = self._sensor_index(sid, role)
-            ccore = core_of(c)
-            ct0 = c.t[:, 0] if c.t.ndim == 2 else c.t
-            c_sh = fr.project_h(c.origin, fr.chainage_at(ct0))[0]
-            c_s = fr.project(c.origin, fr.chainage_at(ct0))
-            self.sc.add(sensor=np.full(int(ccore.sum()), k), sh=c_sh[ccore], s=c_s[ccore],
-                        t=ct0[ccore])
-            if xs_sh_sorted.size == 0:
+            if c is P:
+                ri, bi, csh, cv, ch, c_scan_s = p_ri, p_bi, p_sh, p_v, p_h, p_scan_s
+            else:
+                ri, bi, csh, cv, ch, c_scan_s = _road.flat_path_coords(fr, c)
+            if xs_sh_sorted.size == 0 or ri.size == 0:
                 continue
-            ok = c.usable & np.isfinite(ch)
-            shq = np.where(ok, csh, 0.0)
-            vq = np.where(ok, cv, 0.0)
-            hr, le, ri = road_quick(shq, vq)
+            ccore = core_of(c)
+            ok = np.isfinite(ch)
+            hr, le, rt = _road_quick(xs_sh_sorted, order, coef, f_left, f_right,
+                                     np.where(ok, csh, 0.0), np.where(ok, cv, 0.0))
             hov = ch - hr
             m = o["road_margin_m"]
             with np.errstate(invalid="ignore"):
-                over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= ri - m)
-            c.cls[over] = CLS_OVERHEAD
-            rec = over & ccore[:, None]
+                over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
+            c.cls[ri[over], bi[over]] = CLS_OVERHEAD
+            rec = over & ccore[ri]
             n_rec = int(np.count_nonzero(rec))
-            # what finish() reads, no more: overhead points are most of what
-            # a long survey keeps (a tunnel fills the detail scanner)
-            # contract chainage only where it is kept (usable beams: no NaN to set)
-            self.ov.add(sensor=np.full(n_rec, k, np.int8), s=_road.cloud_path_s(fr, c, rec),
-                        sh=csh[rec], v=cv[rec],
-                        h=ch[rec], hq=hov[rec])
-            if c is P:
+            if n_rec:
+                # what finish() reads, no more: overhead points are most of what
+                # a long survey keeps (a tunnel fills the detail scanner)
+                s_rec = fr.project(c.xyz[ri[rec], bi[rec]], c_scan_s[ri[rec]])
+                self.ov.add(sensor=np.full(n_rec, k, np.int8), s=s_rec, sh=csh[rec], v=cv[rec],
+                            h=ch[rec], hq=hov[rec])
+            if c is P and n_rec:
                 # keep whole profile scans that see a structure (cross-section plots)
-                n_over = rec.sum(axis=1)
+                n_over = np.bincount(ri[rec], minlength=S)
+                okP = P.usable & np.isfinite(h)
                 for r in np.flatnonzero(n_over >= 3):   # per scan kept, not per point
-                    okr = ok[r]
+                    okr = okP[r]
                     self.keep[int(rowmap[r])] = (float(o_sh[r]), float(o_s[r]),
-                                                 cv[r][okr].astype(np.float32),
-                                                 ch[r][okr].astype(np.float32),
+                                                 v[r][okr].astype(np.float32),
+                                                 h[r][okr].astype(np.float32),
                                                  c.cls[r][okr].copy())
+
+    def _add_coverage(self, clouds, t_core, scans):
+        """Record every core scan's place (sh, s) per scanner (coverage)."""
+        fr = self.frame
+        done = set()
+        for sid, (t0, origin) in (scans or {}).items():
+            t0 = np.asarray(t0, float)
+            origin = np.asarray(origin, float).reshape(-1, 3)
+            if t_core is not None:
+                m = (t0 >= t_core[0]) & (t0 < t_core[1])
+                t0, origin = t0[m], origin[m]
+            c = clouds.get(sid)
+            role = c.role if c is not None else self.roles.get(sid) or _role_of(self.session, sid)
+            k = self._sensor_index(sid, role)
+            ch = fr.chainage_at(t0)
+            self.sc.add(sensor=np.full(t0.size, k), sh=fr.project_h(origin, ch)[0],
+                        s=fr.project(origin, ch), t=t0)
+            done.add(sid)
+        for sid, c in clouds.items():
+            if sid in done:
+                continue
+            k = self._sensor_index(sid, c.role)
+            ct0 = c.t[:, 0] if c.t.ndim == 2 else c.t
+            m = np.ones(ct0.shape, bool) if t_core is None else (ct0 >= t_core[0]) & (ct0 < t_core[1])
+            ch = fr.chainage_at(ct0[m])
+            self.sc.add(sensor=np.full(int(m.sum()), k), sh=fr.project_h(c.origin[m], ch)[0],
+                        s=fr.project(c.origin[m], ch), t=ct0[m])
 
     # ------------------------------------------------------------------
     def finish(self) -> Analysis:

@@ -264,6 +264,34 @@ def cloud_path_coords(frame: PathFrame, cloud: SensorCloud, with_s: bool = True)
     return s, sh, v, h
 
 
+def flat_path_coords(frame: PathFrame, cloud: SensorCloud, mask=None):
+    """Path coordinates of the usable beams of a cloud only, as flat arrays.
+
+    A scan without echoes costs nothing here (most of the detail scanner's
+    scans outside structures).  The numbers are those of
+    :func:`cloud_path_coords` at the same beams.
+
+    Parameters
+    ----------
+    mask : (S, B) bool, optional
+        Restrict further (default: ``cloud.usable``).
+
+    Returns
+    -------
+    ri, bi : (n,) int64 row and beam of each point (row-major order)
+    sh, v, h : (n,) float64 (m)
+    scan_s : (S,) float64 chainage of each scan's cross-section (the Newton guess)
+    """
+    m = cloud.usable if mask is None else (cloud.usable & mask)
+    ri, bi = np.nonzero(m)
+    scan_s = _scan_s(frame, cloud)
+    if ri.size == 0:
+        z = np.zeros(0)
+        return ri, bi, z, z.copy(), z.copy(), scan_s
+    sh, v, h = frame.project_h(cloud.xyz[ri, bi], scan_s[ri])
+    return ri, bi, sh, v, h, scan_s
+
+
 def _scan_s(frame: PathFrame, cloud: SensorCloud):
     """Chainage of each scan's cross-section (the Newton guess of its beams)."""
     t0 = cloud.t[:, 0] if cloud.t.ndim == 2 else cloud.t
@@ -288,17 +316,123 @@ class RoadFit:
         self.right = right    # (S,) rightmost road point v (m)
 
 
-def _batched_fit(w, X, y):
-    """Weighted least squares per row: w, y (S, B); X (S, B, k) -> (S, k)."""
-    A = np.einsum("sb,sbi,sbj->sij", w, X, X)
-    b = np.einsum("sb,sbi,sb->si", w, X, y)
-    k = X.shape[2]
-    A = A + np.eye(k) * 1e-9
-    ok = np.linalg.det(A) > 1e-12
-    coef = np.zeros((w.shape[0], k))
-    if np.any(ok):
-        coef[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
-    return coef, ok
+@njit(cache=True)
+def _wls_line(w, vv, hh, lo, hi):
+    """Weighted least-squares line h = c0 + c1 v over beams [lo, hi) of one
+    row (the arithmetic of _batched_fit with k = 2): (c0, c1, ok)."""
+    a00 = 0.0
+    a01 = 0.0
+    a11 = 0.0
+    b0 = 0.0
+    b1 = 0.0
+    for j in range(lo, hi):
+        wj = w[j]
+        if wj != 0.0:
+            x = vv[j]
+            a00 += wj
+            a01 += wj * x
+            a11 += wj * x * x
+            b0 += wj * hh[j]
+            b1 += wj * x * hh[j]
+    a00 += 1e-9
+    a11 += 1e-9
+    det = a00 * a11 - a01 * a01
+    if not det > 1e-12:
+        return 0.0, 0.0, False
+    return (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det, True
+
+
+@njit(cache=True)
+def _classify_kernel(v, h, usable, origin_h, origin_v, has_ov, band_m, tol_m, noise_below_m,
+                     road, noise, coef, sigma, left, right):
+    """classify_road per scan (see there); outputs filled in place."""
+    S, B = v.shape
+    cand = np.zeros(B, np.bool_)
+    vv = np.zeros(B)
+    hh = np.zeros(B)
+    w = np.zeros(B)
+    ws = np.zeros(B)
+    res = np.zeros(B)
+    side_l = np.zeros(B, np.bool_)
+    a = np.empty(B)
+    scales = (0.4, 0.15, 0.08, 0.05)
+    side_scales = (0.05, 0.04)
+    for r in range(S):
+        for j in range(B):
+            hj = h[r, j]
+            c = usable[r, j] and np.isfinite(hj) and abs(hj) < band_m and hj < origin_h[r] - 0.5
+            cand[j] = c
+            vv[j] = v[r, j] if c else 0.0
+            hh[j] = hj if c else 0.0
+            w[j] = 1.0 if c else 0.0
+            side_l[j] = (v[r, j] > origin_v[r]) if has_ov else True
+        c0 = 0.0
+        c1 = 0.0
+        # 1. one robust crossfall line (Tukey biweight, shrinking scale)
+        for scale in scales:
+            c0, c1, ok = _wls_line(w, vv, hh, 0, B)
+            for j in range(B):
+                u = (hh[j] - (c0 + c1 * vv[j])) / scale
+                u = min(max(u, -1.0), 1.0)
+                w[j] = (1 - u * u) ** 2 if cand[j] else 0.0
+        # 2. each side its own line, started from the common one
+        for side in (True, False):
+            for j in range(B):
+                ws[j] = w[j] if side_l[j] == side else 0.0
+            s0, s1 = c0, c1
+            for scale in side_scales:
+                d0, d1, ok2 = _wls_line(ws, vv, hh, 0, B)
+                n_in = 0
+                for j in range(B):
+                    if ws[j] > 0.1:
+                        n_in += 1
+                if ok2 and n_in >= 8:
+                    s0, s1 = d0, d1
+                else:
+                    s0, s1 = c0, c1
+                for j in range(B):
+                    u = (hh[j] - (s0 + s1 * vv[j])) / scale
+                    u = min(max(u, -1.0), 1.0)
+                    ws[j] = (1 - u * u) ** 2 if (cand[j] and side_l[j] == side) else 0.0
+            for j in range(B):
+                if side_l[j] == side:
+                    res[j] = hh[j] - (s0 + s1 * vv[j])
+        # robust scale of the inliers
+        na = 0
+        for j in range(B):
+            if cand[j] and abs(res[j]) < 0.05:
+                a[na] = abs(res[j])
+                na += 1
+        sg = 1.4826 * np.median(a[:na]) if na > 0 else tol_m / 3
+        sigma[r] = sg
+        tol = max(tol_m, 3 * sg)
+        nr = 0
+        for j in range(B):
+            rd = cand[j] and abs(res[j]) <= tol
+            road[r, j] = rd
+            if rd:
+                nr += 1
+        lf = np.nan
+        rt = np.nan
+        if nr < 5:
+            for j in range(B):
+                road[r, j] = False
+        else:
+            for j in range(B):
+                if road[r, j]:
+                    x = v[r, j]
+                    if not lf >= x:
+                        lf = x
+                    if not rt <= x:
+                        rt = x
+        left[r] = lf
+        right[r] = rt
+        lim = -max(noise_below_m, 5 * sg)
+        for j in range(B):
+            noise[r, j] = cand[j] and res[j] < lim
+        coef[r, 0] = c0
+        coef[r, 1] = c1
+        coef[r, 2] = 0.0
 
 
 def classify_road(v, h, origin_h, usable, *, origin_v=None, band_m: float = 0.8,
@@ -310,7 +444,8 @@ def classify_road(v, h, origin_h, usable, *, origin_v=None, band_m: float = 0.8,
     height, then one line on each side of the scanner (a crown, a change of
     crossfall); road = residual within ``max(tol_m, 3 sigma)``.  Ruts
     (1-3 cm) stay inside the tolerance and are kept by the local road fit
-    later; wall bases and kerbs are rejected.
+    later; wall bases and kerbs are rejected.  Per scan, compiled: no state
+    crosses scans, so chunking cannot change the result.
 
     Parameters
     ----------
@@ -334,52 +469,22 @@ def classify_road(v, h, origin_h, usable, *, origin_v=None, band_m: float = 0.8,
     -------
     RoadFit
     """
+    v = np.ascontiguousarray(v, float)
+    h = np.ascontiguousarray(h, float)
     S, B = v.shape
-    cand = usable & np.isfinite(h) & (np.abs(h) < band_m) & (h < origin_h[:, None] - 0.5)
-    vv = np.where(cand, v, 0.0)
-    hh = np.where(cand, h, 0.0)
-    X = np.stack([np.ones_like(vv), vv], axis=2)
-    w = cand.astype(float)
-    # 1. one robust crossfall line per scan (Tukey biweight, shrinking scale)
-    for scale in (0.4, 0.15, 0.08, 0.05):
-        coef, ok = _batched_fit(w, X, hh)
-        res = hh - np.einsum("sbi,si->sb", X, coef)
-        u = np.clip(res / scale, -1, 1)
-        w = np.where(cand, (1 - u * u) ** 2, 0.0)
-    # 2. each side of the scanner its own line (a crowned road, a kerb-side
-    #    channel), started from the common one; wall bases and kerbs are the
-    #    outliers the biweight drops
-    side_l = v > origin_v[:, None] if origin_v is not None else np.ones_like(cand)
-    res_side = np.empty_like(hh)
-    coefs = []
-    for side in (side_l, ~side_l):
-        ws = np.where(side, w, 0.0)
-        cs = coef.copy()
-        for scale in (0.05, 0.04):
-            c2, ok2 = _batched_fit(ws, X, hh)
-            enough = ok2 & (np.sum(ws > 0.1, axis=1) >= 8)
-            cs = np.where(enough[:, None], c2, coef)
-            r = hh - np.einsum("sbi,si->sb", X, cs)
-            u = np.clip(r / scale, -1, 1)
-            ws = np.where(cand & side, (1 - u * u) ** 2, 0.0)
-        coefs.append(cs)
-        res_side = np.where(side, hh - np.einsum("sbi,si->sb", X, cs), res_side)
-    res = res_side
-    # robust scale of the inliers
-    a = np.where(cand & (np.abs(res) < 0.05), np.abs(res), np.nan)
-    with np.errstate(all="ignore"):
-        sigma = 1.4826 * np.nanmedian(a, axis=1)
-    sigma = np.where(np.isfinite(sigma), sigma, tol_m / 3)
-    tol = np.maximum(tol_m, 3 * sigma)[:, None]
-    road = cand & (np.abs(res) <= tol)
-    n = road.sum(axis=1)
-    road &= (n >= 5)[:, None]
-    with np.errstate(all="ignore"):
-        left = np.nanmax(np.where(road, v, np.nan), axis=1)
-        right = np.nanmin(np.where(road, v, np.nan), axis=1)
-    coef = np.c_[coef, np.zeros(S)]
+    road = np.zeros((S, B), bool)
+    noise = np.zeros((S, B), bool)
+    coef = np.zeros((S, 3))
+    sigma = np.zeros(S)
+    left = np.full(S, np.nan)
+    right = np.full(S, np.nan)
+    has_ov = origin_v is not None
+    o_v = np.ascontiguousarray(origin_v if has_ov else np.zeros(S), float)
+    _classify_kernel(v, h, np.ascontiguousarray(usable, bool), np.ascontiguousarray(origin_h, float),
+                     o_v, has_ov, float(band_m), float(tol_m), float(noise_below_m),
+                     road, noise, coef, sigma, left, right)
     fit = RoadFit(road, coef, sigma, left, right)
-    fit.noise = cand & (res < -np.maximum(noise_below_m, 5 * sigma)[:, None])
+    fit.noise = noise
     return fit
 
 
