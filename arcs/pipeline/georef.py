@@ -28,7 +28,8 @@ from arcs.pipeline.types import CLS_OTHER, SensorCloud
 
 log = logging.getLogger(__name__)
 
-__all__ = ["beam_angles", "beam_times", "georeference", "georeference_exact"]
+__all__ = ["beam_angles", "beam_times", "georeference", "georeference_exact", "rows_with_echo",
+           "sensor_origins"]
 
 KNOT_DT_S = 1.0e-3
 MIN_RANGE_M = 0.05      # echoes closer than this are the front window / dirt
@@ -53,6 +54,56 @@ def beam_times(t_scan, angle_rad, scan_freq_hz) -> np.ndarray:
     rel = (a - a[..., :1]) / (2 * np.pi)
     rel = np.broadcast_to(rel, (t_scan.size, a.shape[-1]))
     return t_scan[:, None] + np.abs(rel) / f[:, None]
+
+
+def rows_with_echo(ranges_mm, n_beams=None, max_range_m: float = 250.0) -> np.ndarray:
+    """Scans with at least one beam :func:`georeference` can make valid.
+
+    Parameters
+    ----------
+    ranges_mm : (S, B)
+        DIST1 in mm, 0 = no echo.
+    n_beams : (S,) int, optional
+        Beams of each scan that are real (the rest is padding).
+    max_range_m : float
+        As given to :func:`georeference`.
+
+    Returns
+    -------
+    (S,) bool: some beam has a range in ``[MIN_RANGE_M, max_range_m]``.  A
+    scan without one yields no point: most detail scans outside structures
+    (nothing within its 3 m), which the orchestrator need not georeference.
+    """
+    r = np.asarray(ranges_mm)
+    if r.ndim != 2:
+        raise ValueError(f"ranges_mm must be (S, B), found shape {r.shape}")
+    nb = np.full(r.shape[0], r.shape[1], np.int64) if n_beams is None else \
+        np.minimum(np.asarray(n_beams, dtype=np.int64), r.shape[1])
+    out = np.empty(r.shape[0], bool)
+    _rows_kernel(r, nb, MIN_RANGE_M, float(max_range_m), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_kernel(r_mm, nb, r_min, r_max, out):      # pragma: no cover - compiled
+    for i in range(r_mm.shape[0]):
+        hit = False
+        for j in range(nb[i]):
+            r = r_mm[i, j] * 1e-3
+            if r >= r_min and r <= r_max:
+                hit = True
+                break
+        out[i] = hit
+
+
+def sensor_origins(t_scan, poses, lever_arm_m) -> np.ndarray:
+    """(S, 3) survey-frame sensor origin at each scan's beam 0 (``t_scan``),
+    as :func:`georeference` gives it in ``SensorCloud.origin``."""
+    t = np.asarray(t_scan, dtype=np.float64)
+    if t.size == 0:
+        return np.empty((0, 3))
+    R = poses.matrix(t)
+    return poses.position(t) + R @ np.asarray(lever_arm_m, dtype=np.float64)
 
 
 def _knots(t_scan, span, knot_dt):

@@ -105,6 +105,11 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: Neighbouring scans :func:`flag_mixed` looks at on either side: none, each
+#: scan is filtered on its own.  The orchestrator may therefore filter only
+#: the scans that hold an echo and needs no overlap between its windows.
+SCAN_CONTEXT = 0
+
 #: Reflectivity threshold of the paper, in LMS200 reflectivity units (Sec. II, step 3).
 LMS200_THRESHOLD = 300.0
 #: Full scale assumed for the LMS200's reflectivity values.  The LMS2xx sends
@@ -667,6 +672,22 @@ def _detect_kernel(r, valid, rem, has_rem, cosd, step, sigma2, q2, gate, min_seg
     rlast = np.zeros(n_beams + 1, np.float64)
     plateau = np.zeros(n_beams, np.bool_)
     for s in range(r.shape[0]):
+        some = False
+        for b in range(n_beams):
+            if valid[s, b]:
+                some = True
+                break
+        if not some:
+            # no beam to filter (most detail scans outside structures): what
+            # the two row passes give such a scan, without running them
+            for b in range(n_beams):
+                seg[s, b] = -1
+                zeta[s, b] = np.nan
+                isolated[s, b] = False
+                short[s, b] = False
+                cand[s, b] = False
+                mixed[s, b] = False
+            continue
         _segment_row(r, valid, s, cosd[s], sigma2, q2, gate, min_seg, seg, isolated, zeta,
                      counts)
         _classify_row(r, rem, has_rem, seg, s, step[s], dmin, dmax, thr, min_seg, window_min,
@@ -847,20 +868,45 @@ def gate_implausible(scanset, sensor_cfg=None, options=None, config: MixedConfig
         LMDscandata listings).  Each gate honours its switch.
     """
     cfg = config if config is not None else _resolve(sensor_cfg, options)
-    r = np.asarray(scanset.ranges_mm, dtype=np.float64)
-    bad = np.zeros(r.shape, bool)
-    if cfg.gate_no_echo:
-        bad |= ~(r > 0) | ~np.isfinite(r)
-    if cfg.gate_range:
-        rm = r * 1e-3
-        bad |= (r > 0) & ((rm < cfg.min_range_m) | (rm > cfg.max_range_m))
-    if cfg.gate_dazzle and scanset.rssi is not None:
+    r = np.asarray(scanset.ranges_mm)
+    if r.dtype.kind != "f":
+        r = r.astype(np.float64)
+    rssi = scanset.rssi
+    dazzle = bool(cfg.gate_dazzle and rssi is not None)
+    if dazzle:
+        rssi = np.asarray(rssi)
+        if rssi.shape != r.shape:
+            raise ValueError(f"rssi shape {rssi.shape} differs from range shape {r.shape}")
         full = float(2 ** int(scanset.rssi_bits) - 1)
-        bad |= np.asarray(scanset.rssi) >= full
+    else:
+        rssi, full = np.zeros((1, 1), np.float32), 0.0
+    bad = np.empty(r.shape, bool)
+    _gate_kernel(r, rssi, bool(cfg.gate_no_echo), bool(cfg.gate_range), dazzle,
+                 float(cfg.min_range_m), float(cfg.max_range_m), full, bad)
     return bad
 
 
-def flag_mixed(scanset, sensor_cfg=None, options=None, config: MixedConfig | None = None):
+@njit(cache=True, nogil=True)
+def _gate_kernel(r_mm, rssi, no_echo, in_range, dazzle, r_min, r_max, full, bad):
+    """The three gates of :func:`gate_implausible` in one pass over the beams."""
+    for s in range(r_mm.shape[0]):
+        for b in range(r_mm.shape[1]):
+            v = r_mm[s, b]
+            echo = v > 0
+            x = False
+            if no_echo and not (echo and np.isfinite(v)):
+                x = True
+            if in_range and echo:
+                rm = v * 1e-3
+                if rm < r_min or rm > r_max:
+                    x = True
+            if dazzle and rssi[s, b] >= full:
+                x = True
+            bad[s, b] = x
+
+
+def flag_mixed(scanset, sensor_cfg=None, options=None, config: MixedConfig | None = None, *,
+               implausible=None):
     """Mixed-pixel mask of one SICK stream (the orchestrator's hook).
 
     Parameters
@@ -877,6 +923,9 @@ def flag_mixed(scanset, sensor_cfg=None, options=None, config: MixedConfig | Non
         :class:`MixedConfig` field overrides (or a dict of those by sensor id).
     config : MixedConfig, optional
         Use this instead of ``sensor_cfg``/``options``.
+    implausible : bool[S, B], optional
+        :func:`gate_implausible` of this scanset with the same options,
+        when the caller has it already (it is not computed again).
 
     Returns
     -------
@@ -889,7 +938,8 @@ def flag_mixed(scanset, sensor_cfg=None, options=None, config: MixedConfig | Non
     r_mm = np.asarray(scanset.ranges_mm, dtype=np.float64)
     if not cfg.enabled or r_mm.size == 0:
         return np.zeros(r_mm.shape, bool)
-    valid = ~gate_implausible(scanset, config=cfg) & (r_mm > 0) & np.isfinite(r_mm)
+    bad = gate_implausible(scanset, config=cfg) if implausible is None else implausible
+    valid = ~np.asarray(bad, dtype=bool) & (r_mm > 0) & np.isfinite(r_mm)
     step = np.radians(np.asarray(scanset.step_deg, dtype=np.float64))
     rssi = scanset.rssi
     if rssi is None and cfg.use_reflectivity:

@@ -33,7 +33,7 @@ import numpy as np
 
 from arcs.errors import ArcsError, SessionError
 from arcs.pipeline import clock as _clock
-from arcs.pipeline.georef import beam_angles, georeference
+from arcs.pipeline.georef import beam_angles, georeference, rows_with_echo, sensor_origins
 from arcs.pipeline.odometry import compute_odometry, yaw_rate_from_gyro, yaw_rate_from_quat
 from arcs.pipeline.quality import jsonable, stream_health, vibration
 from arcs.pipeline.trajectory import (
@@ -123,6 +123,11 @@ def _ss_apply(ss, fn_arr):
 
 def _ss_slice(ss, lo: int, hi: int):
     return _ss_apply(ss, lambda a: a[lo:hi])
+
+
+def _ss_take(ss, rows):
+    """The scans ``rows`` (bool mask or indices) of a ScanSet, a copy."""
+    return _ss_apply(ss, lambda a: a[rows])
 
 
 def _pad_beams(a, b):
@@ -451,6 +456,18 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
                 fits=fits, traj=traj, poses=poses, odo=odo, att=att, prof_id=prof_id, quality=quality)
 
 
+def _takes_scans(analyser) -> bool:
+    """Whether the analyser's ``add_chunk`` takes ``scans=`` (every scan's
+    beam-0 time and sensor origin, so that empty scans need no cloud rows)."""
+    import inspect
+
+    try:
+        params = inspect.signature(analyser.add_chunk).parameters
+    except (TypeError, ValueError):
+        return False
+    return "scans" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
 def _model_keep(chain, spacing):
     """Scans whose chainage bucket differs from the previous scan's: at most one
     scan per ``spacing`` metres, decided on the global index (chunk-invariant)."""
@@ -539,39 +556,66 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     if progress is not None:
         progress.start()
         task = progress.add_task("georeferencing", total=n_win)
+    # A mixed-pixel filter without scan context (mixed.SCAN_CONTEXT == 0)
+    # filters each scan alone: the windows need no overlap, and scans
+    # without an echo are dropped before it (most detail scans outside
+    # structures).  The clearance analyser still gets every scan's time and
+    # sensor origin (``scans=``) for its coverage; one that does not take
+    # them gets every scan.
+    ctx = None if mixed_mod is None else getattr(mixed_mod, "SCAN_CONTEXT", None)
+    ov = 0 if mixed_mod is None else (max(0, opts.overlap_scans) if ctx is None else int(ctx))
+    pass_scans = analyser is not None and _takes_scans(analyser)
+    compact = analyser is None or pass_scans
     try:
         for w in range(n_win):
-            clouds = {}
+            clouds, scans = {}, {}
             for sid, sc in cfg_by_id.items():
                 a, b = int(cuts[sid][w]), int(cuts[sid][w + 1])
                 if b <= a:
                     continue
                 t = _now()
-                ov = max(0, opts.overlap_scans) if mixed_mod is not None else 0
                 lo = max(0, a - ov)
                 ext = streams[sid].take(lo, b + ov)
                 timer.add("read", t)
                 if ext is None or not len(ext):
                     continue
-                core = _ss_slice(ext, a - int(ext.scan[0]), b - int(ext.scan[0]))
+                s0 = a - int(ext.scan[0])
+                core = ext if (s0 == 0 and len(ext) <= b - a) else _ss_slice(ext, s0, b - int(ext.scan[0]))
                 if not len(core):
                     continue
-                mixed = None
-                if mixed_mod is not None:
-                    t = _now()
-                    m = np.asarray(mixed_mod.flag_mixed(ext, sc, hook_opts), dtype=bool)
-                    s0 = a - int(ext.scan[0])
-                    mixed = m[s0:s0 + len(core)]
-                    timer.add("mixed", t)
                 t = _now()
                 idx = g["index"][sid]
                 pos = np.searchsorted(idx.scan, core.scan)
-                ang = beam_angles(core.start_angle_deg, core.step_deg, core.ranges_mm.shape[1])
-                cloud = georeference(sid, sc.role or "profile", core.scan, g["t_scan"][sid][pos],
-                                     core.ranges_mm, ang, core.scan_freq_hz, poses, sc.rotation,
-                                     sc.lever_arm_m, rssi=core.rssi, mixed=mixed)
+                t_core = g["t_scan"][sid][pos]
+                if pass_scans:
+                    scans[sid] = (t_core, sensor_origins(t_core, poses, sc.lever_arm_m))
+                keep = rows_with_echo(core.ranges_mm, core.n_beams) if compact else None
+                sub = core if keep is None or keep.all() else _ss_take(core, keep)
+                timer.add("georef", t)
+                if not len(sub):
+                    continue
+                bad = mixed = None
+                if mixed_mod is not None:
+                    t = _now()
+                    if ctx == 0:
+                        if gate_mod is not None:
+                            bad = np.asarray(gate_mod.gate_implausible(sub, sc, hook_opts), dtype=bool)
+                        mixed = np.asarray(mixed_mod.flag_mixed(sub, sc, hook_opts, implausible=bad),
+                                           dtype=bool)
+                    else:
+                        # a filter with context sees the neighbours whatever the chunking
+                        m = np.asarray(mixed_mod.flag_mixed(ext, sc, hook_opts), dtype=bool)
+                        mixed = m[s0:s0 + len(core)]
+                        mixed = mixed if keep is None else mixed[keep]
+                    timer.add("mixed", t)
+                t = _now()
+                ang = beam_angles(sub.start_angle_deg, sub.step_deg, sub.ranges_mm.shape[1])
+                cloud = georeference(sid, sc.role or "profile", sub.scan,
+                                     t_core if keep is None else t_core[keep],
+                                     sub.ranges_mm, ang, sub.scan_freq_hz, poses, sc.rotation,
+                                     sc.lever_arm_m, rssi=sub.rssi, mixed=mixed)
                 # beams past a shorter scan's own count are padding, not echoes
-                nb = np.asarray(core.n_beams)
+                nb = np.asarray(sub.n_beams)
                 if np.any(nb < cloud.valid.shape[1]):
                     cloud.valid &= np.arange(cloud.valid.shape[1])[None, :] < nb[:, None]
                     cloud.mixed &= cloud.valid
@@ -579,7 +623,8 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     # echoes no scanner produces as measurements (out of range,
                     # dazzled) stay in points.parquet as noise, and nothing
                     # downstream uses them
-                    bad = np.asarray(gate_mod.gate_implausible(core, sc, hook_opts), dtype=bool)
+                    if bad is None:
+                        bad = np.asarray(gate_mod.gate_implausible(sub, sc, hook_opts), dtype=bool)
                     noise = bad & cloud.valid
                     cloud.valid &= ~bad
                     cloud.mixed &= cloud.valid
@@ -587,14 +632,17 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     cloud.extra["noise"] = noise
                 clouds[sid] = cloud
                 timer.add("georef", t)
+            if analyser is not None and (clouds or scans):
+                t = _now()
+                if pass_scans:
+                    analyser.add_chunk(clouds, scans=scans)
+                else:
+                    analyser.add_chunk(clouds)
+                timer.add("clearance", t)
             if not clouds:
                 if task is not None:
                     progress.advance(task)
                 continue
-            if analyser is not None:
-                t = _now()
-                analyser.add_chunk(clouds)
-                timer.add("clearance", t)
             t = _now()
             for sid, c in clouds.items():
                 noise = c.extra.get("noise")

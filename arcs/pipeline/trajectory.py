@@ -22,9 +22,9 @@ first profile scan).
 from __future__ import annotations
 
 import logging
-import warnings
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -170,46 +170,100 @@ def scan_relative_pitch(ranges_mm, angle_rad, R_vehicle_from_sensor, lever_arm_m
         axis.  ``theta`` is measured against the chord of the road from
         there to the rear axle, i.e. the road's slope at ``x_s / 2``.
     """
-    r = np.asarray(ranges_mm, dtype=np.float64) * 1e-3
-    a = np.broadcast_to(np.asarray(angle_rad, dtype=np.float64), r.shape)
-    R = np.asarray(R_vehicle_from_sensor, dtype=float)
-    lev = np.asarray(lever_arm_m, dtype=float)
-    cx, sy = r * np.cos(a), r * np.sin(a)
-    x = R[0, 0] * cx + R[0, 1] * sy + lev[0]
-    y = R[1, 0] * cx + R[1, 1] * sy + lev[1]
-    z = R[2, 0] * cx + R[2, 1] * sy + lev[2]
-    ok = (r > 0) & (np.abs(z) < road_gate_m)
+    r_mm = np.asarray(ranges_mm)
+    if r_mm.dtype != np.float64 and r_mm.dtype != np.float32:
+        r_mm = r_mm.astype(np.float64)
+    S, B = r_mm.shape
+    a = np.asarray(angle_rad, dtype=np.float64)
+    if a.ndim == 1:
+        ca, sa = np.cos(a)[None, :], np.sin(a)[None, :]        # one layout: (1, B)
+    else:
+        ca, sa = np.cos(a), np.sin(a)
+    R = np.ascontiguousarray(R_vehicle_from_sensor, dtype=np.float64)
+    lev = np.ascontiguousarray(lever_arm_m, dtype=np.float64)
+    theta = np.empty(S)
+    xs = np.empty(S)
     lo, hi = track_band_m
-    out = []
-    for side in (y > 0, y < 0):
-        m = ok & side & (np.abs(y) >= lo) & (np.abs(y) <= hi)
-        n = m.sum(axis=1)
-        with warnings.catch_warnings():                 # all-NaN rows: no road on that side
-            warnings.simplefilter("ignore", RuntimeWarning)
-            zm = np.nanmedian(np.where(m, z, np.nan), axis=1)
-            ym = np.nanmedian(np.where(m, y, np.nan), axis=1)
-            xm = np.nanmedian(np.where(m, x, np.nan), axis=1)
-        out.append((np.where(n >= min_beams, zm, np.nan), ym, xm))
-    (zl, yl, xl), (zr, yr, xr) = out
-    with np.errstate(all="ignore"):
-        # the medians give a robust first line; then a least-squares line
-        # z = a0 + a1 y through the beams within ``fit_gate_m`` of it (every
-        # beam's range noise averaged, not only the middle one's)
+    _relative_pitch_kernel(r_mm, ca, sa, R, lev, float(lo), float(hi), float(road_gate_m),
+                           int(min_beams), float(fit_gate_m), theta, xs)
+    return theta, xs
+
+
+@numba.njit(cache=True, nogil=True)
+def _nanfree_median(v, n):
+    """Median of v[:n] as np.nanmedian gives it (NaN for n == 0)."""
+    if n == 0:
+        return np.nan
+    w = np.sort(v[:n])
+    h = n // 2
+    if n % 2:
+        return w[h]
+    return (w[h - 1] + w[h]) / 2.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _relative_pitch_kernel(r_mm, ca, sa, R, lev, lo, hi, road_gate, min_beams, fit_gate,
+                           theta, xs_out):      # pragma: no cover - compiled
+    """Per scan: the road beams beside the vehicle, the median start line and
+    two least-squares refits (see :func:`scan_relative_pitch`)."""
+    S, B = r_mm.shape
+    one = ca.shape[0] == 1
+    x = np.empty(B)
+    y = np.empty(B)
+    z = np.empty(B)
+    band = np.empty(B, np.bool_)
+    bz = np.empty(B)
+    by = np.empty(B)
+    bx = np.empty(B)
+    med = np.empty(6)
+    for i in range(S):
+        ai = 0 if one else i
+        for j in range(B):
+            r = r_mm[i, j] * 1e-3
+            cx = r * ca[ai, j]
+            sy = r * sa[ai, j]
+            x[j] = R[0, 0] * cx + R[0, 1] * sy + lev[0]
+            y[j] = R[1, 0] * cx + R[1, 1] * sy + lev[1]
+            z[j] = R[2, 0] * cx + R[2, 1] * sy + lev[2]
+            ay = abs(y[j])
+            band[j] = (r > 0) and (abs(z[j]) < road_gate) and (ay >= lo) and (ay <= hi)
+        # medians of the road points on each side (left y > 0, right y < 0)
+        for side in range(2):
+            n = 0
+            for j in range(B):
+                if band[j] and ((y[j] > 0) if side == 0 else (y[j] < 0)):
+                    bz[n] = z[j]
+                    by[n] = y[j]
+                    bx[n] = x[j]
+                    n += 1
+            zm = _nanfree_median(bz, n)
+            med[3 * side] = zm if n >= min_beams else np.nan
+            med[3 * side + 1] = _nanfree_median(by, n)
+            med[3 * side + 2] = _nanfree_median(bx, n)
+        zl, yl, xl, zr, yr, xr = med[0], med[1], med[2], med[3], med[4], med[5]
         a1 = (zr - zl) / (yr - yl)
         a0 = zl - a1 * yl
-        band = ok & (np.abs(y) >= lo) & (np.abs(y) <= hi)
         for _ in range(2):
-            m = band & (np.abs(z - (a0[:, None] + a1[:, None] * y)) < fit_gate_m)
-            w = m.astype(np.float64)
-            n, sy, sz = w.sum(1), (w * y).sum(1), (w * z).sum(1)
-            syy, syz = (w * y * y).sum(1), (w * y * z).sum(1)
+            n = 0.0
+            sy = 0.0
+            sz = 0.0
+            syy = 0.0
+            syz = 0.0
+            for j in range(B):
+                if band[j] and abs(z[j] - (a0 + a1 * y[j])) < fit_gate:
+                    n += 1.0
+                    sy += y[j]
+                    sz += z[j]
+                    syy += y[j] * y[j]
+                    syz += y[j] * z[j]
             den = n * syy - sy * sy
             a1 = (n * syz - sy * sz) / den
             a0 = (sz - a1 * sy) / n
-        z0 = np.where(np.isfinite(zl) & np.isfinite(zr), a0, np.nan)
+        z0 = a0 if (np.isfinite(zl) and np.isfinite(zr)) else np.nan
         xs = 0.5 * (xl + xr)
-        theta = np.arctan(-z0 / xs)
-    return np.where(np.isfinite(theta) & (np.abs(xs) >= 0.3), theta, np.nan), xs
+        th = np.arctan(-z0 / xs)
+        theta[i] = th if (np.isfinite(th) and abs(xs) >= 0.3) else np.nan
+        xs_out[i] = xs
 
 
 def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior, dist):
