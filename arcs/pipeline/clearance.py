@@ -77,6 +77,9 @@ DEFAULTS = dict(
     refit_grow=2.0,
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object          # the minimum's refit neighbourhood, x the fit neighbourhood
     posted_match_m=150.0,
+    road_near_m=15.0,         # road points kept this close (along) to overhead points
+    overhead_budget_mb=256.0,  # overhead points held in memory; past it they wait on disk
+    scratch_dir=None,          # where they wait (default: the system's temporary folder)
 )
 
 
@@ -203,6 +206,131 @@ class _Store:
         return p[0]
 
 
+# overhead points as kept between add_chunk and finish: chainage in float64,
+# the rest in float32 (0.5 um at 10 m) to halve what a long survey holds
+_OV_DTYPE = np.dtype([("sensor", np.int8), ("sh", np.float64), ("ds", np.float32),
+                      ("v", np.float32), ("h", np.float32), ("hq", np.float32)])
+
+
+class _PointStore:
+    """Overhead points in chunk records, written to a scratch folder past a
+    memory budget, read back per structure.
+
+    A structure's measurement needs only its own points, but where the
+    structures are is known only once the lane model (which needs the whole
+    drive) is: so the points wait, on disk once they pass ``budget_mb``
+    (a tunnel fills the detail scanner with ~200 000 points per second).
+    """
+
+    def __init__(self, budget_mb: float, folder=None):
+        self.budget = float(budget_mb) * 1e6
+        self.folder = folder
+        self._tmp = None
+        self.records: list = []     # [s_lo, s_hi, array or path]
+        self.in_memory = 0
+        self.n = 0
+        self.spilled = 0
+
+    def add(self, rec: np.ndarray) -> None:
+        if rec.size == 0:
+            return
+        s = rec["sh"] + rec["ds"]
+        self.records.append([float(s.min()), float(s.max()), rec])
+        self.in_memory += rec.nbytes
+        self.n += rec.size
+        while self.in_memory > self.budget:
+            self._spill_oldest()
+
+    def _spill_oldest(self) -> None:
+        import tempfile
+
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="arcs-overhead-", dir=self.folder)
+        for r in self.records:
+            if isinstance(r[2], np.ndarray):
+                path = Path(self._tmp.name) / f"rec{id(r)}_{self.spilled}.npy"
+                np.save(path, r[2])
+                self.in_memory -= r[2].nbytes
+                self.spilled += r[2].nbytes
+                r[2] = path
+                return
+        self.in_memory = 0
+
+    def _load(self, r):
+        return r[2] if isinstance(r[2], np.ndarray) else np.load(r[2])
+
+    def __iter__(self):
+        """Every record, in order (loaded one at a time)."""
+        for r in self.records:
+            yield self._load(r)
+
+    def select(self, s0: float, s1: float) -> np.ndarray:
+        """The points with contract chainage in [s0, s1], in order."""
+        parts = []
+        for r in self.records:
+            if r[1] < s0 or r[0] > s1:
+                continue
+            a = self._load(r)
+            s = a["sh"] + a["ds"]
+            parts.append(a[(s >= s0) & (s <= s1)])
+        return np.concatenate(parts) if parts else np.zeros(0, _OV_DTYPE)
+
+    def close(self) -> None:
+        self.records = []
+        self.in_memory = 0
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+
+class _RoadBuffer:
+    """Road points kept only near overhead points.
+
+    The road model is needed under structures only.  Road points wait until
+    the vehicle is ``lag_m`` past them (no later overhead point can lie
+    within ``near_m`` of them any more), then stay only if an overhead point
+    lies within ``near_m`` along the drive: a per-point decision on complete
+    information, so chunking does not change it.
+    """
+
+    def __init__(self, near_m: float = 15.0, lag_m: float = 40.0):
+        self.near = float(near_m)
+        self.lag = float(lag_m)
+        self.pending: list = []
+        self.kept: list = []
+        self.occ = np.zeros(0, np.int64)     # 1 m bins of overhead sh seen so far
+
+    def add(self, sh, v, h, overhead_sh, front_sh: float) -> None:
+        if np.size(overhead_sh):
+            ob = np.unique(np.floor(overhead_sh[np.isfinite(overhead_sh)]).astype(np.int64))
+            self.occ = np.union1d(self.occ, ob)
+        if np.size(sh):
+            self.pending.append((float(np.nanmax(sh)), sh, v, h))
+        while self.pending and self.pending[0][0] < front_sh - self.lag:
+            self._decide(self.pending.pop(0))
+
+    def _decide(self, p) -> None:
+        _, sh, v, h = p
+        if self.occ.size == 0:
+            return
+        b = np.floor(sh).astype(np.int64)
+        i = np.searchsorted(self.occ, b - int(np.ceil(self.near)))
+        near = (i < self.occ.size) & (self.occ[np.minimum(i, self.occ.size - 1)] <= b + int(np.ceil(self.near)))
+        if near.any():
+            self.kept.append((sh[near], v[near], h[near]))
+
+    def finish(self):
+        """(sh, v, h) of every road point kept."""
+        while self.pending:
+            self._decide(self.pending.pop(0))
+        if not self.kept:
+            z = np.zeros(0)
+            return z, z.copy(), z.copy()
+        sh, v, h = (np.concatenate(x) for x in zip(*self.kept, strict=True))
+        self.kept = [(sh, v, h)]
+        return sh, v, h
+
+
 class Analyser:
     """Streaming road / lane / structure / clearance analysis.
 
@@ -229,8 +357,8 @@ class Analyser:
         self.sensors: list[str] = []
         self.roles: dict[str, str] = {}
         self.xs = _Store()          # profile cross-sections
-        self.rd = _Store()          # road points
-        self.ov = _Store()          # overhead points
+        self.rdb = _RoadBuffer(near_m=o["road_near_m"])   # road points near overhead points
+        self.ovs = _PointStore(o["overhead_budget_mb"], o["scratch_dir"])   # overhead points
         self.ln = _Store()          # line candidates
         self.sc = _Store()          # scans of every sensor (coverage)
         self.keep = {}              # full profile scans with overhead (details)
@@ -316,7 +444,8 @@ class Analyser:
         self.ln.add(xs=rowmap[cand["scan"][cm]], v=cand["v"][cm], sh=cand["sh"][cm],
                     width=cand["width"][cm])
         rr = road[p_ri, p_bi] & core[p_ri]
-        self.rd.add(sh=p_sh[rr], v=p_v[rr], h=p_h[rr])
+        road_pts = (p_sh[rr], p_v[rr], p_h[rr])
+        over_sh = []
         self.sig_road.append(fit.sigma[core])
 
         # road profile per profile scan, for the quick height above road
@@ -355,8 +484,15 @@ class Analyser:
                 # what finish() reads, no more: overhead points are most of what
                 # a long survey keeps (a tunnel fills the detail scanner)
                 s_rec = fr.project(c.xyz[ri[rec], bi[rec]], c_scan_s[ri[rec]])
-                self.ov.add(sensor=np.full(n_rec, k, np.int8), s=s_rec, sh=csh[rec], v=cv[rec],
-                            h=ch[rec], hq=hov[rec])
+                a = np.empty(n_rec, _OV_DTYPE)
+                a["sensor"] = k
+                a["sh"] = csh[rec]
+                a["ds"] = s_rec - csh[rec]
+                a["v"] = cv[rec]
+                a["h"] = ch[rec]
+                a["hq"] = hov[rec]
+                self.ovs.add(a)
+                over_sh.append(csh[rec])
             if c is P and n_rec:
                 # keep whole profile scans that see a structure (cross-section plots)
                 n_over = np.bincount(ri[rec], minlength=S)
@@ -367,6 +503,8 @@ class Analyser:
                                                  v[r][okr].astype(np.float32),
                                                  h[r][okr].astype(np.float32),
                                                  c.cls[r][okr].copy())
+        front = float(np.nanmax(o_sh)) if np.isfinite(o_sh).any() else -np.inf
+        self.rdb.add(*road_pts, np.concatenate(over_sh) if over_sh else np.zeros(0), front)
 
     def _add_coverage(self, clouds, t_core, scans):
         """Record every core scan's place (sh, s) per scanner (coverage)."""
@@ -398,6 +536,12 @@ class Analyser:
     # ------------------------------------------------------------------
     def finish(self) -> Analysis:
         """Track lanes, find structures, measure every lane (see module doc)."""
+        try:
+            return self._finish()
+        finally:
+            self.ovs.close()
+
+    def _finish(self) -> Analysis:
         o = self.o
         an = Analysis()
         xs = {k: self.xs.get(k) for k in ("t", "sh", "s", "v_org", "h_org", "left", "right",
@@ -419,38 +563,61 @@ class Analyser:
         an.lanes = dict(chainage_m=xs["s"], sh_m=xs["sh"], offsets_m=offs, n_lanes=lm.n_lanes,
                         left_border_v_m=lm.bounds[:, 0], inferred=lm.inferred)
 
-        # ---- road model -----------------------------------------------
+        # ---- road model: wheel contacts over the whole drive, scanned road
+        # near the overhead points (per structure, see _road_near)
         from scipy.spatial import cKDTree
-        r_sh, r_v, r_h = self.rd.get("sh"), self.rd.get("v"), self.rd.get("h")
+        self._road_all = self.rdb.finish()
         w_sh, w_v, w_h = _road.wheel_points(self.frame, self.traj, o["track_m"])
         sig = np.concatenate(self.sig_road) if self.sig_road else np.zeros(0)
         self.sigma_road_pt = float(np.median(sig)) if sig.size else 0.012
         self.sigma_road_pt = max(self.sigma_road_pt, 0.002)
-        self.road_tree = cKDTree(np.c_[r_sh / o["road_rad_s"], r_v / o["road_rad_v"]]) if r_sh.size else None
-        self.seen_tree = cKDTree(np.c_[r_sh, r_v]) if r_sh.size else None
-        self.road_pts = (r_sh, r_v, r_h)
         self._blind_trees = {}     # see _blind_tree
         self.wheel_pts = (w_sh, w_v, w_h)
         self.wheel_tree = cKDTree(np.c_[w_sh, w_v]) if w_sh.size else None
 
-        # ---- structures -----------------------------------------------
-        ov = {k: self.ov.get(k) for k in ("s", "sh", "v", "h", "hq")}
-        ov["sensor"] = self.ov.get("sensor", np.int8).astype(int)
-        lane, left_v = lm.lane_of(ov["sh"], ov["v"])
-        ov["lane"] = lane
-        ov["left_v"] = left_v
-        inroad = lane > 0
-        found = _structures.find_structures(ov["s"][inroad], ov["hq"][inroad], v=ov["v"][inroad],
-                                            wide=(ov["s"], ov["v"], ov["hq"]))
+        # ---- structures: where the overhead points above the road lie
+        occ = _structures.Occupancy()
+        for rec in self.ovs:
+            lane, _ = lm.lane_of(rec["sh"], rec["v"])
+            s = rec["sh"] + rec["ds"]
+            inroad = lane > 0
+            occ.add(s[inroad], rec["hq"][inroad], wide=(s, rec["v"], rec["hq"]))
+        found = _structures.find_structures_binned(occ)
         sc_sensor = self.sc.get("sensor", int)
         sc_s = self.sc.get("s")
         for k, st in enumerate(found, start=1):
+            # only this structure's points and the road around it in memory
+            ov = self._structure_points(st, lm)
+            self._road_near(st["start_chainage_m"], st["end_chainage_m"])
             entry, det = self._measure(k, st, ov, lm, sc_sensor, sc_s)
             an.structures.append(entry)
             det["summary"] = entry
             an.details.append(det)
         self._posted(an.structures)
         return an
+
+    def _structure_points(self, st, lm):
+        """The overhead points of one structure (its chainage extent), as the
+        float64 arrays _measure reads, with their lane."""
+        a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
+        ov = {"sh": a["sh"].astype(float), "v": a["v"].astype(float), "h": a["h"].astype(float),
+              "hq": a["hq"].astype(float), "sensor": a["sensor"].astype(int)}
+        ov["s"] = ov["sh"] + a["ds"]
+        ov["lane"], ov["left_v"] = lm.lane_of(ov["sh"], ov["v"])
+        return ov
+
+    def _road_near(self, s0, s1, margin_m: float = 10.0):
+        """Road points (and their trees) around a structure; road_at reads them."""
+        from scipy.spatial import cKDTree
+
+        o = self.o
+        a_sh, a_v, a_h = self._road_all
+        m = (a_sh >= s0 - margin_m) & (a_sh <= s1 + margin_m)
+        r_sh, r_v, r_h = a_sh[m], a_v[m], a_h[m]
+        self.road_tree = cKDTree(np.c_[r_sh / o["road_rad_s"], r_v / o["road_rad_v"]]) if r_sh.size else None
+        self.seen_tree = cKDTree(np.c_[r_sh, r_v]) if r_sh.size else None
+        self.road_pts = (r_sh, r_v, r_h)
+        self._blind_trees.pop("road", None)
 
     # ------------------------------------------------------------------
     def road_at(self, sh, v):

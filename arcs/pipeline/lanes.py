@@ -301,6 +301,29 @@ def _back_start(sc_s, vis, a, die_m):
     return i0
 
 
+@njit(cache=True)
+def _lane_kernel(bounds, rows, v):
+    """LaneModel.lane_of per place: the number of boundaries of its
+    cross-section left of (>=) it, when it lies between the outermost two."""
+    n = v.size
+    L = bounds.shape[1]
+    lane = np.zeros(n, np.int64)
+    left = np.empty(n)
+    for i in range(n):
+        r = rows[i]
+        cnt = 0
+        nb = 0
+        for k in range(L):
+            b = bounds[r, k]
+            if b == b:
+                nb += 1
+                if b >= v[i]:
+                    cnt += 1
+        lane[i] = cnt if (cnt >= 1 and cnt <= nb - 1) else 0
+        left[i] = bounds[r, 0]
+    return lane, left
+
+
 class LaneModel:
     """Lane boundaries per cross-section.
 
@@ -340,7 +363,7 @@ class LaneModel:
         pick_hi = np.abs(self.sh[hi] - sh) < np.abs(self.sh[lo] - sh)
         return np.where(pick_hi, hi, lo)
 
-    def lane_of(self, sh, v, block: int = 1 << 20):
+    def lane_of(self, sh, v):
         """Lane number (1 = leftmost) of places (sh, v); 0 outside the road.
 
         Returns
@@ -350,23 +373,13 @@ class LaneModel:
         """
         if self.sh.size == 0:
             return np.zeros(np.shape(v), int), np.full(np.shape(v), np.nan)
-        sh = np.asarray(sh)
-        v = np.asarray(v)
-        if sh.ndim == 1 and sh.size > block:
-            # in blocks: the (N, L) temporaries of a whole survey's overhead
-            # points would be the largest allocation of the analysis
-            lane = np.empty(sh.size, int)
-            left = np.empty(sh.size)
-            for a in range(0, sh.size, block):
-                lane[a:a + block], left[a:a + block] = self.lane_of(sh[a:a + block], v[a:a + block])
-            return lane, left
-        r = self.row(sh)
-        b = self.bounds[r]                         # (N, L) sorted left (large v) first
-        n_b = np.sum(np.isfinite(b), axis=1)
-        with np.errstate(invalid="ignore"):
-            cnt = np.sum(b >= v[:, None], axis=1)
-        lane = np.where((cnt >= 1) & (cnt <= n_b - 1), cnt, 0)
-        return lane, b[:, 0]
+        sh = np.asarray(sh, float)
+        v = np.asarray(v, float)
+        shape = np.broadcast(sh, v).shape
+        r = self.row(np.broadcast_to(sh, shape).reshape(-1))
+        lane, left = _lane_kernel(np.ascontiguousarray(self.bounds, float), r,
+                                  np.ascontiguousarray(np.broadcast_to(v, shape), float).reshape(-1))
+        return lane.reshape(shape), left.reshape(shape)
 
     def offsets(self):
         """Boundaries as offsets from the left border (m, rightwards +)."""

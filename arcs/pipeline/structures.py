@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["find_structures", "DEFAULTS"]
+__all__ = ["find_structures", "find_structures_binned", "Occupancy", "DEFAULTS"]
 
 DEFAULTS = dict(
     bin_m=0.25,          # chainage bin of the occupancy
@@ -30,6 +30,92 @@ DEFAULTS = dict(
     barrier_max_m=4.9,
     arch_m=0.35,         # underside rising this much from the sides to the middle: a vault
 )
+
+
+class Occupancy:
+    """Where overhead points lie along the drive, binned: what
+    :func:`find_structures` needs, accumulated chunk by chunk so that the
+    points themselves need not be held.
+
+    Per chainage bin (``bin_m``) of the points above the road: count,
+    lowest and highest chainage, lowest raw height; per (chainage bin,
+    0.5 m lateral bin) of the points for the vault test: count and lowest
+    raw height.
+    """
+
+    def __init__(self, bin_m: float = DEFAULTS["bin_m"], v_bin_m: float = 0.5):
+        self.bin_m = float(bin_m)
+        self.v_bin_m = float(v_bin_m)
+        self._road = []      # (bin, count, smin, smax, hmin) per add
+        self._wide = []      # (bin, vbin, count, hmin) per add
+
+    def add(self, s, h, v=None, *, wide=None):
+        """Add points above the road ``(s, h)`` (lateral ``v``), and the
+        points for the vault test ``wide = (s, v, h)`` (default: the same)."""
+        s = np.asarray(s, float)
+        h = np.asarray(h, float)
+        if s.size:
+            b = np.floor(s / self.bin_m).astype(np.int64)
+            b0 = int(b.min())
+            i = b - b0
+            n = int(i.max()) + 1
+            cnt = np.bincount(i, minlength=n)
+            smin = np.full(n, np.inf)
+            smax = np.full(n, -np.inf)
+            hmin = np.full(n, np.inf)
+            np.minimum.at(smin, i, s)
+            np.maximum.at(smax, i, s)
+            np.minimum.at(hmin, i, h)
+            nz = np.flatnonzero(cnt)
+            self._road.append((nz + b0, cnt[nz], smin[nz], smax[nz], hmin[nz]))
+        if wide is None and v is not None:
+            wide = (s, v, h)
+        if wide is not None:
+            ws, wv, wh = (np.asarray(x, float) for x in wide)
+            if ws.size:
+                b = np.floor(ws / self.bin_m).astype(np.int64)
+                c = np.floor(wv / self.v_bin_m).astype(np.int64)
+                b0, c0 = int(b.min()), int(c.min())
+                nc = int(c.max()) - c0 + 1
+                key = (b - b0) * nc + (c - c0)
+                n = int(key.max()) + 1
+                cnt = np.bincount(key, minlength=n)
+                hmin = np.full(n, np.inf)
+                np.minimum.at(hmin, key, wh)
+                nz = np.flatnonzero(cnt)
+                self._wide.append((nz // nc + b0, nz % nc + c0, cnt[nz], hmin[nz]))
+
+    def road_bins(self):
+        """(bin, count, smin, smax, hmin) merged over every add, by bin."""
+        if not self._road:
+            z = np.zeros(0)
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z
+        b, cnt, smin, smax, hmin = (np.concatenate(x) for x in zip(*self._road, strict=True))
+        u, inv = np.unique(b, return_inverse=True)
+        out_c = np.bincount(inv, weights=cnt, minlength=u.size).astype(np.int64)
+        out_lo = np.full(u.size, np.inf)
+        out_hi = np.full(u.size, -np.inf)
+        out_h = np.full(u.size, np.inf)
+        np.minimum.at(out_lo, inv, smin)
+        np.maximum.at(out_hi, inv, smax)
+        np.minimum.at(out_h, inv, hmin)
+        self._road = [(u, out_c, out_lo, out_hi, out_h)]
+        return u, out_c, out_lo, out_hi, out_h
+
+    def wide_cells(self):
+        """(bin, vbin, count, hmin) merged over every add."""
+        if not self._wide:
+            z = np.zeros(0, np.int64)
+            return z, z, z, np.zeros(0)
+        b, c, cnt, hmin = (np.concatenate(x) for x in zip(*self._wide, strict=True))
+        key = np.stack([b, c], axis=1)
+        u, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        out_c = np.bincount(inv, weights=cnt, minlength=len(u)).astype(np.int64)
+        out_h = np.full(len(u), np.inf)
+        np.minimum.at(out_h, inv, hmin)
+        self._wide = [(u[:, 0], u[:, 1], out_c, out_h)]
+        return u[:, 0], u[:, 1], out_c, out_h
 
 
 def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):
@@ -59,41 +145,46 @@ def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):
     """
     o = dict(DEFAULTS)
     o.update(opts or {})
-    s = np.asarray(s, float)
-    if s.size == 0:
+    occ = Occupancy(o["bin_m"])
+    occ.add(s, clear_raw, v, wide=wide)
+    return find_structures_binned(occ, o)
+
+
+def find_structures_binned(occ: Occupancy, opts: dict | None = None):
+    """:func:`find_structures` from an :class:`Occupancy` (same result,
+    except that the vault test takes the lateral cells of the structure's
+    chainage bins rather than of its exact extent)."""
+    o = dict(DEFAULTS)
+    o.update(opts or {})
+    bins, cnt, smin, smax, hmin = occ.road_bins()
+    if bins.size == 0:
         return []
-    b = o["bin_m"]
-    i0 = np.floor(s.min() / b)
-    idx = (np.floor(s / b) - i0).astype(np.int64)
-    cnt = np.bincount(idx)
-    occ = cnt >= o["min_pts_bin"]
-    on = np.flatnonzero(occ)
+    occupied = cnt >= o["min_pts_bin"]
+    on = np.flatnonzero(occupied)
     if on.size == 0:
         return []
+    b = occ.bin_m
     # runs of occupied bins, gaps up to merge_gap merged
-    gap = np.diff(on) * b - b
+    gap = np.diff(bins[on]) * b - b
     cut = np.flatnonzero(gap > o["merge_gap_m"])
-    starts = np.r_[on[0], on[cut + 1]]
-    ends = np.r_[on[cut], on[-1]]
+    starts = np.r_[bins[on[0]], bins[on[cut + 1]]]
+    ends = np.r_[bins[on[cut]], bins[on[-1]]]
+    wb, wc, wcnt, wh = occ.wide_cells()
     out = []
     for a, e in zip(starts, ends, strict=False):      # one iteration per structure
-        m = (idx >= a) & (idx <= e)
-        if m.sum() < o["min_pts"]:
+        m = (bins >= a) & (bins <= e)
+        n_pts = int(cnt[m].sum())
+        if n_pts < o["min_pts"]:
             continue
-        ss = s[m]
         # extent: robust ends (a stray echo in the first/last bin is cut by
         # the occupancy; the extreme points of occupied bins remain)
-        st, en = float(ss.min()), float(ss.max())
+        st, en = float(smin[m].min()), float(smax[m].max())
         length = en - st
-        low = float(np.nanmin(clear_raw[m]))
+        low = float(hmin[m].min())
         arched = False
-        if length >= o["bridge_min_m"]:
-            if wide is not None:
-                ws, wv, wh = (np.asarray(a) for a in wide)
-                mw = (ws >= st) & (ws <= en)
-                arched = _vaulted(wv[mw], wh[mw], o["arch_m"])
-            elif v is not None:
-                arched = _vaulted(np.asarray(v)[m], clear_raw[m], o["arch_m"])
+        if length >= o["bridge_min_m"] and wb.size:
+            mw = (wb >= a) & (wb <= e)
+            arched = _vaulted_cells(wc[mw], wcnt[mw], wh[mw], o["arch_m"])
         if length >= o["tunnel_min_m"] or arched:
             kind = "tunnel"
         elif length >= o["bridge_min_m"]:
@@ -103,26 +194,27 @@ def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):
         else:
             kind = "overhead"
         out.append(dict(start_chainage_m=st, end_chainage_m=en, kind=kind, vaulted=bool(arched),
-                        n_points=int(m.sum()), lowest_raw_m=low))
+                        n_points=n_pts, lowest_raw_m=low))
     return out
 
 
-def _vaulted(v, h, arch_m, wall_below_m: float = 3.0):
-    """True when the underside is a vault across the road.
+def _vaulted_cells(c, cnt, h, arch_m, wall_below_m: float = 3.0):
+    """True when the underside is a vault across the road, from (0.5 m lateral
+    bin, count, lowest h) cells.
 
-    Lowest underside per 0.5 m lateral bin; bins whose lowest point is a
-    wall or a pier (lower than ``wall_below_m``) are dropped; a vault rises
-    from both ends of what is left to a crown ``arch_m`` higher, inside.
-    A flat or tilted deck (crossfall) has its highest bin at one end.
+    Bins whose lowest point is a wall or a pier (lower than ``wall_below_m``)
+    are dropped; a vault rises from both ends of what is left to a crown
+    ``arch_m`` higher, inside.  A flat or tilted deck (crossfall) has its
+    highest bin at one end.
     """
-    if v.size < 50:
+    if cnt.sum() < 50:
         return False
-    b = np.floor(v / 0.5).astype(np.int64)
-    b -= b.min()
-    low = np.full(b.max() + 1, np.inf)
-    np.minimum.at(low, b, h)
-    cnt = np.bincount(b)
-    good = np.flatnonzero((cnt >= 5) & np.isfinite(low) & (low > wall_below_m))
+    c0 = int(c.min())
+    n = int(c.max()) - c0 + 1
+    low = np.full(n, np.inf)
+    np.minimum.at(low, c - c0, h)
+    tot = np.bincount(c - c0, weights=cnt, minlength=n)
+    good = np.flatnonzero((tot >= 5) & np.isfinite(low) & (low > wall_below_m))
     if good.size < 8:
         return False
     prof = low[good]
