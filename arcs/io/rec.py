@@ -38,8 +38,8 @@ import numpy as np
 
 from arcs.errors import RecError
 
-__all__ = ["MAGIC", "MAX_PAYLOAD", "Record", "RecStats", "RecReader", "RecWriter", "read_rec",
-           "iter_rec_blocks"]
+__all__ = ["MAGIC", "MAX_PAYLOAD", "Record", "RecStats", "CrcMemo", "RecReader", "RecWriter",
+           "read_rec", "iter_rec_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,23 @@ class Record:
     payload: bytes
     offset: int
     after_gap: bool = False
+
+
+@dataclass(frozen=True)
+class CrcMemo:
+    """The CRC verdicts of a pass over a ``.rec`` file, so that a later pass
+    over the same, unchanged file need not compute them again.
+
+    Records whose header starts before ``checked_to`` were checked; their
+    failures are at the file offsets ``failures``.  ``size`` and
+    ``mtime_ns`` identify the file as it was: a reader given a memo of a
+    file that has changed since ignores it.
+    """
+
+    size: int
+    mtime_ns: int
+    checked_to: int
+    failures: np.ndarray         # int64 file offsets of the records whose CRC failed
 
 
 @dataclass
@@ -169,6 +186,10 @@ class RecReader:
         window (one copy less), dropping the pages of each block from this
         process once it is cut (they stay in the OS page cache), so memory
         stays bounded.  :meth:`blocks` and :func:`read_rec` always map.
+    crc_memo
+        :meth:`crc_memo` of an earlier reader of this file: the CRCs it
+        checked are taken from it instead of being computed again (the
+        memo is ignored when the file's size or modification time differ).
 
     The header is read and checked on construction.  Iterate for
     :class:`Record` objects, or call :meth:`read_block` / :meth:`blocks`
@@ -178,7 +199,8 @@ class RecReader:
     """
 
     def __init__(self, path: str | os.PathLike, *, allow_truncated: bool = True,
-                 block_bytes: int = _BLOCK_BYTES, mapped: bool = False):
+                 block_bytes: int = _BLOCK_BYTES, mapped: bool = False,
+                 crc_memo: CrcMemo | None = None):
         self.path = Path(path)
         self.allow_truncated = allow_truncated
         self.mapped = mapped
@@ -200,7 +222,18 @@ class RecReader:
             raise
         self.data_offset = self._f.tell()
         self._mem = np.empty(0, np.uint8)
+        st = os.fstat(self._f.fileno())
+        self._ident = (st.st_size, st.st_mtime_ns)
+        self._memo = crc_memo if crc_memo is not None and \
+            (crc_memo.size, crc_memo.mtime_ns) == self._ident else None
+        self._walked_to = self.data_offset     # records before this offset have been checked
         self._rewind()
+
+    def crc_memo(self) -> CrcMemo:
+        """The CRC verdicts met so far (see :class:`CrcMemo`); after reading
+        to the end, another reader of the unchanged file can skip them."""
+        return CrcMemo(self._ident[0], self._ident[1], int(self._walked_to),
+                       np.array(sorted(set(self.stats.crc_failure_offsets)), np.int64))
 
     def _read_header(self) -> dict:
         head = self._f.read(_FILE_HEAD.size)
@@ -342,7 +375,12 @@ class RecReader:
         finally:
             if gc_was:
                 gc.enable()
-        bad = np.fromiter(map(zlib.crc32, views), np.int64, len(views)) != crcs
+        memo = self._memo
+        if memo is not None and offs[-1] < memo.checked_to:
+            # an earlier pass checked these records: its verdicts, not the CRCs again
+            bad = np.isin(offs, memo.failures)
+        else:
+            bad = np.fromiter(map(zlib.crc32, views), np.int64, len(views)) != crcs
         k = offs.size
         if bad.any():
             for i in np.flatnonzero(bad).tolist():
@@ -362,6 +400,7 @@ class RecReader:
                         break
             bad = bad[:k]
             offs, lens, ts, rel, views = offs[:k], lens[:k], ts[:k], rel[:k], views[:k]
+        self._walked_to = max(self._walked_to, int(offs[k - 1]) + 1)
         good = ~bad
         after_gap = np.empty(k, bool)
         after_gap[0] = self._gap

@@ -488,6 +488,18 @@ def _walk_nb(buf, starts, lengths):  # pragma: no cover - compiled
     return sig, err, where
 
 
+@numba.njit(cache=True, nogil=True)
+def _rows_nonzero(rows, lo, hi, out):  # pragma: no cover - compiled
+    """out[i]: some byte of rows[i, lo:hi] is not 0 (a channel with a value)."""
+    for i in range(rows.shape[0]):
+        hit = False
+        for j in range(lo, hi):
+            if rows[i, j] != 0:
+                hit = True
+                break
+        out[i] = hit
+
+
 def _name(code: int) -> str:
     return int(code).to_bytes(5, "big").decode("ascii", "replace")
 
@@ -600,6 +612,9 @@ class ScanIndex:
     scan_freq_hz: np.ndarray       # float64 [S]
     n_beams: np.ndarray            # int32 [S]
     stats: SickStats = field(default_factory=SickStats)
+    # the CRC verdicts of the .rec records (arcs.io.rec.CrcMemo): passed to
+    # iter_sick, a second pass over the unchanged file skips computing them
+    crc_memo: object = None
 
     def __len__(self) -> int:
         return int(self.scan.shape[0])
@@ -649,10 +664,12 @@ def _ts_to_us(y, mo, d, h, mi, s, us) -> np.ndarray:
 class _Decoder:
     """Stateful LMDscandata decoder: frames, groups and decodes chunks of a stream."""
 
-    def __init__(self, sensor: str = "", path: str = "<stream>", index_only: bool = False):
+    def __init__(self, sensor: str = "", path: str = "<stream>", index_only: bool = False,
+                 skip_empty: bool = False):
         self.sensor = sensor
         self.path = path
         self.index_only = index_only
+        self.skip_empty = skip_empty
         self.tail = b""
         self.tail_ends = np.zeros(0, np.int64)
         self.tail_t = np.zeros(0, np.int64)
@@ -811,6 +828,35 @@ class _Decoder:
             n_beams[sel] = d[0][1] if d else 0
         if self.index_only:
             return ScanIndex(self.sensor, scan, host, dev, tx, tc, sc, scan_freq, n_beams, st)
+        if self.skip_empty and S:
+            # scans whose DIST1 holds no echo at all are left out before any
+            # beam is converted (counters and clocks were unwrapped over all)
+            keep = np.zeros(S, bool)
+            for sel, lay, a in groups:
+                k = next((k for k, c in enumerate(lay.channels) if c[0] == "DIST1"), None)
+                if k is None or lay.channels[k][1] == 0:
+                    continue
+                name, count, bits = lay.channels[k]
+                p = f"c16_{k}_" if bits == 16 else f"c8_{k - len(lay.ch16)}_"
+                rows = a.view(np.uint8).reshape(a.shape[0], a.dtype.itemsize)
+                off = a.dtype.fields[p + "values"][1]
+                hit = np.empty(a.shape[0], bool)
+                _rows_nonzero(rows, off, off + count * (bits // 8), hit)
+                keep[sel] = hit
+            if not keep.all():
+                if single:
+                    groups = [(sel, lay, a[keep]) for sel, lay, a in groups]
+                else:
+                    new_pos = np.cumsum(keep) - 1        # position among the kept scans
+                    groups = [(new_pos[sel[keep[sel]]], lay, a[keep[sel]]) for sel, lay, a in groups]
+                    groups = [g for g in groups if g[2].shape[0]]
+                    if len(groups) == 1:
+                        single = True
+                        groups = [(slice(None), groups[0][1], groups[0][2])]
+                scan, host, dev, tx, tc, sc, scan_freq, n_beams = (
+                    v[keep] for v in (scan, host, dev, tx, tc, sc, scan_freq, n_beams))
+                S = int(keep.sum())
+                lays = [g[1] for g in groups]
 
         bmax = max((c[1] for lay in lays for c in lay.channels), default=self.bmax)
         self.bmax = bmax
@@ -1017,11 +1063,13 @@ def read_sick(path: str | os.PathLike) -> ScanSet:
     return out
 
 
-def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 0) -> Iterator:
+def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 0,
+                  skip_empty: bool = False, crc_memo=None, memo_out: list | None = None) -> Iterator:
     from arcs.io.rec import RecReader
 
-    with RecReader(path, mapped=True) as rd:
-        dec = _Decoder(str(rd.header.get("sensor", "")), str(path), index_only=index_only)
+    with RecReader(path, mapped=True, crc_memo=crc_memo) as rd:
+        dec = _Decoder(str(rd.header.get("sensor", "")), str(path), index_only=index_only,
+                       skip_empty=skip_empty)
         crc_seen = 0
         pending = SickStats()       # counts of chunks without scans, not yielded
         yielded = False
@@ -1031,9 +1079,9 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
             nonlocal crc_seen, pending, yielded, target
             b0 = dec.base
             out = dec.feed(data, ends, times, gaps, final=final)
-            if len(out) and chunk_scans:
+            if out.stats.scans and chunk_scans:
                 # aim the next chunk at chunk_scans scans of this stream's size
-                target = max(1, chunk_scans * (dec.base - b0) // len(out))
+                target = max(1, chunk_scans * (dec.base - b0) // out.stats.scans)
             out.stats.crc_failures = rd.stats.crc_failures - crc_seen
             crc_seen = rd.stats.crc_failures
             if len(out) == 0 and not (final and (not yielded or pending.telegrams or
@@ -1056,11 +1104,14 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
             z = np.zeros(0, np.int64)
             blk = (b"", z, z, z)
         out = emit(*blk, final=True)
+        if memo_out is not None:
+            memo_out.append(rd.crc_memo())
         if out is not None:
             yield out
 
 
-def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096) -> Iterator[ScanSet]:
+def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096, *,
+              skip_empty: bool = False, crc_memo=None) -> Iterator[ScanSet]:
     """Decode a big ``.rec`` file in chunks with bounded memory.
 
     Parameters
@@ -1072,6 +1123,15 @@ def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096) -> Iterator[Scan
         boundaries, sized from the bytes per scan seen so far (the first
         assumes 2 KiB per scan); the framer's tail is carried into the next
         chunk.
+    skip_empty
+        Leave out the scans whose DIST1 channel holds no echo (every value
+        0) before their beams are converted: a detail scanner sees nothing
+        in most of its scans outside structures.  ``scan`` still gives each
+        kept scan's index in the stream and ``stats.scans`` counts every
+        decoded scan, so a consumer knows how far the stream has gone.
+    crc_memo
+        ``ScanIndex.crc_memo`` of :func:`read_sick_index` on this file: the
+        record CRCs are not computed again (ignored when the file changed).
 
     Yields
     ------
@@ -1085,7 +1145,8 @@ def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096) -> Iterator[Scan
     """
     # 2 KiB per scan is between an LMS1xx (1.2 KiB) and an LMS4000 (3 KiB).
     chunk_scans = max(1, int(chunk_scans))
-    yield from _iter_decoded(path, chunk_scans * 2048, index_only=False, chunk_scans=chunk_scans)
+    yield from _iter_decoded(path, chunk_scans * 2048, index_only=False, chunk_scans=chunk_scans,
+                             skip_empty=skip_empty, crc_memo=crc_memo)
 
 
 def read_sick_index(path: str | os.PathLike) -> ScanIndex:
@@ -1095,11 +1156,12 @@ def read_sick_index(path: str | os.PathLike) -> ScanIndex:
     indices agree) but never materialises the beam arrays; memory is
     bounded by streaming the file in chunks.
     """
-    parts = list(_iter_decoded(path, 64 << 20, index_only=True))
+    memo: list = []
+    parts = list(_iter_decoded(path, 64 << 20, index_only=True, memo_out=memo))
     st = SickStats()
     for p in parts:
         st.add(p.stats)
     cat = {k: np.concatenate([getattr(p, k) for p in parts])
            for k in ("scan", "host_time_ns", "device_time_us", "transmit_time_us",
                      "telegram_counter", "scan_counter", "scan_freq_hz", "n_beams")}
-    return ScanIndex(parts[0].sensor, stats=st, **cat)
+    return ScanIndex(parts[0].sensor, stats=st, crc_memo=memo[0] if memo else None, **cat)

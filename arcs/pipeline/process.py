@@ -74,6 +74,8 @@ class ProcessOptions:
     reader_chunk_scans: int = 2048
     model_spacing_m: float = 0.5        # model.ply: one scan per sensor every this much chainage
     model_spacing_overhead_m: float = 0.2   # ... and this dense where a scan sees a structure
+    skip_empty_scans: bool = True       # scans without an echo are not decoded, filtered or
+                                        # georeferenced (same results; False for tests)
     extra: dict = field(default_factory=dict)   # passed through to the hooks
 
     def hook_options(self) -> dict:
@@ -184,24 +186,26 @@ def _ss_concat(parts):
     return type(first)(**kw)
 
 
-def _scan_chunks(path, chunk_scans: int, sensor_id: str | None = None):
+def _scan_chunks(path, chunk_scans: int, sensor_id: str | None = None, skip_empty: bool = False,
+                 crc_memo=None):
     """ScanSets of one scanner file in stream order: a ``.rec`` stream in
-    chunks, or a ``.mat`` recording (docs/MATLAB.md) in one piece."""
+    chunks (without the scans that hold no echo when ``skip_empty``), or a
+    ``.mat`` recording (docs/MATLAB.md) in one piece."""
     if Path(path).suffix.lower() == ".mat":
         from arcs.report.matlab import read_mat_scanset
 
         return iter([read_mat_scanset(path, sensor_id)])
     from arcs.io.sick import iter_sick
 
-    return iter_sick(path, chunk_scans)
+    return iter_sick(path, chunk_scans, skip_empty=skip_empty, crc_memo=crc_memo)
 
 
-def _relative_pitch(path, sc, scan_index, t_scan, chunk_scans: int):
+def _relative_pitch(path, sc, scan_index, t_scan, chunk_scans: int, crc_memo=None):
     """(t, theta, x_line): the body's pitch against the road seen by scanner ``sc``
     in every scan (:func:`arcs.pipeline.trajectory.scan_relative_pitch`),
     read chunk by chunk (three numbers per scan are kept)."""
     ts, th, xs = [], [], []
-    for part in _scan_chunks(path, chunk_scans, sc.id):
+    for part in _scan_chunks(path, chunk_scans, sc.id, crc_memo=crc_memo):
         if not len(part):
             continue
         pos = np.searchsorted(scan_index, part.scan)
@@ -220,40 +224,42 @@ class _ScanStream:
     """Scans of one scanner by contract scan index, read forward with bounded memory.
 
     Keeps the reader's chunks as they come and hands out views; only a
-    window that spans two chunks is copied (once).
+    window that spans two chunks is copied (once).  With ``skip_empty`` the
+    scans without any echo are not decoded: a window then holds only the
+    scans with one (their ``scan`` says which).
     """
 
-    def __init__(self, path, chunk_scans: int, sensor_id: str | None = None):
+    def __init__(self, path, chunk_scans: int, sensor_id: str | None = None, skip_empty: bool = False,
+                 crc_memo=None):
         from arcs.io.sick import SickStats
 
-        self._it = _scan_chunks(path, chunk_scans, sensor_id)
+        self._it = _scan_chunks(path, chunk_scans, sensor_id, skip_empty, crc_memo)
         self._parts: list = []
         self.stats = SickStats()
         self._done = False
-
-    def _last(self) -> int:
-        return int(self._parts[-1].scan[-1]) if self._parts else -1
+        self._covered = 0          # scans of the stream read so far, kept or not
 
     def take(self, lo: int, hi: int):
         """Scans with index in [lo, hi) (fewer at the stream's end); forgets
-        everything before ``lo``.  None when nothing is left."""
-        while not self._done and self._last() < hi - 1:
+        everything before ``lo``.  None when there is none."""
+        while not self._done and self._covered < hi:
             try:
                 part = next(self._it)
             except StopIteration:
                 self._done = True
                 break
             self.stats.add(part.stats)
+            self._covered += part.stats.scans
             if len(part):
+                self._covered = max(self._covered, int(part.scan[-1]) + 1)
                 self._parts.append(part)
         while self._parts and int(self._parts[0].scan[-1]) < lo:
             self._parts.pop(0)
         pieces = []
         for p in self._parts:
-            s0 = int(p.scan[0])
-            a, b = max(0, lo - s0), min(len(p), hi - s0)
+            a, b = np.searchsorted(p.scan, [lo, hi])
             if b > a:
-                pieces.append(p if (a == 0 and b == len(p)) else _ss_slice(p, a, b))
+                pieces.append(p if (a == 0 and b == len(p)) else _ss_slice(p, int(a), int(b)))
         if not pieces:
             return None
         return pieces[0] if len(pieces) == 1 else _ss_concat(pieces)
@@ -435,7 +441,7 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     # sees beside the wheels: the squat without the IMU's double integration
     prof_cfg = next(s for s in scanners if s.id == prof_id)
     rel = _relative_pitch(session.path(prof_cfg), prof_cfg, index[prof_id].scan, t_scan[prof_id],
-                          opts.reader_chunk_scans)
+                          opts.reader_chunk_scans, getattr(index[prof_id], "crc_memo", None))
     gamma, squat = path_elevation(att, odo, imu.acc, imu_cfg.rotation, imu_cfg.lever_arm_m, rel_pitch=rel)
     quality["odometer"]["suspension_squat"] = squat
     try:
@@ -526,12 +532,24 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     n_win = max(1, int(np.floor((t_hi - t_lo) / opts.chunk_seconds)) + 1)
     edges = t_lo + opts.chunk_seconds * np.arange(n_win + 1)
     edges[-1] = np.inf
+    # A mixed-pixel filter without scan context (mixed.SCAN_CONTEXT == 0)
+    # filters each scan alone: the windows need no overlap, and scans
+    # without an echo can be left out before it, from the reader on (most
+    # detail scans outside structures).  The clearance analyser still gets
+    # every scan's time and sensor origin (``scans=``) for its coverage; one
+    # that does not take them gets every scan.
+    ctx = None if mixed_mod is None else getattr(mixed_mod, "SCAN_CONTEXT", None)
+    ov = 0 if mixed_mod is None else (max(0, opts.overlap_scans) if ctx is None else int(ctx))
+    pass_scans = analyser is not None and _takes_scans(analyser)
+    compact = opts.skip_empty_scans and (analyser is None or pass_scans)
+    skip_read = compact and (mixed_mod is None or ctx == 0)
     cuts, streams, keep_dense, keep_sparse = {}, {}, {}, {}
     for sc in g["scanners"]:
         ts = np.maximum.accumulate(g["t_scan"][sc.id])
         cuts[sc.id] = np.searchsorted(ts, edges, side="left")
         cuts[sc.id][-1] = ts.size
-        streams[sc.id] = _ScanStream(session.path(sc), opts.reader_chunk_scans, sc.id)
+        streams[sc.id] = _ScanStream(session.path(sc), opts.reader_chunk_scans, sc.id, skip_read,
+                                     getattr(g["index"][sc.id], "crc_memo", None))
         ch = poses.chainage(g["t_scan"][sc.id])
         keep_sparse[sc.id] = _model_keep(ch, opts.model_spacing_m)
         keep_dense[sc.id] = _model_keep(ch, opts.model_spacing_overhead_m)
@@ -556,16 +574,6 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     if progress is not None:
         progress.start()
         task = progress.add_task("georeferencing", total=n_win)
-    # A mixed-pixel filter without scan context (mixed.SCAN_CONTEXT == 0)
-    # filters each scan alone: the windows need no overlap, and scans
-    # without an echo are dropped before it (most detail scans outside
-    # structures).  The clearance analyser still gets every scan's time and
-    # sensor origin (``scans=``) for its coverage; one that does not take
-    # them gets every scan.
-    ctx = None if mixed_mod is None else getattr(mixed_mod, "SCAN_CONTEXT", None)
-    ov = 0 if mixed_mod is None else (max(0, opts.overlap_scans) if ctx is None else int(ctx))
-    pass_scans = analyser is not None and _takes_scans(analyser)
-    compact = analyser is None or pass_scans
     try:
         for w in range(n_win):
             clouds, scans = {}, {}
@@ -574,23 +582,26 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                 if b <= a:
                     continue
                 t = _now()
-                lo = max(0, a - ov)
-                ext = streams[sid].take(lo, b + ov)
+                idx = g["index"][sid]
+                if pass_scans:
+                    t_all = g["t_scan"][sid][a:b]
+                    scans[sid] = (t_all, sensor_origins(t_all, poses, sc.lever_arm_m))
+                timer.add("georef", t)
+                t = _now()
+                ext = streams[sid].take(max(0, a - ov), b + ov)
                 timer.add("read", t)
                 if ext is None or not len(ext):
                     continue
-                s0 = a - int(ext.scan[0])
-                core = ext if (s0 == 0 and len(ext) <= b - a) else _ss_slice(ext, s0, b - int(ext.scan[0]))
+                i0, i1 = np.searchsorted(ext.scan, [a, b])
+                core = ext if (i0 == 0 and i1 == len(ext)) else _ss_slice(ext, int(i0), int(i1))
                 if not len(core):
                     continue
                 t = _now()
-                idx = g["index"][sid]
-                pos = np.searchsorted(idx.scan, core.scan)
-                t_core = g["t_scan"][sid][pos]
-                if pass_scans:
-                    scans[sid] = (t_core, sensor_origins(t_core, poses, sc.lever_arm_m))
                 keep = rows_with_echo(core.ranges_mm, core.n_beams) if compact else None
-                sub = core if keep is None or keep.all() else _ss_take(core, keep)
+                if keep is not None and keep.all():
+                    keep = None
+                sub = core if keep is None else _ss_take(core, keep)
+                t_sub = g["t_scan"][sid][np.searchsorted(idx.scan, sub.scan)]
                 timer.add("georef", t)
                 if not len(sub):
                     continue
@@ -605,15 +616,13 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     else:
                         # a filter with context sees the neighbours whatever the chunking
                         m = np.asarray(mixed_mod.flag_mixed(ext, sc, hook_opts), dtype=bool)
-                        mixed = m[s0:s0 + len(core)]
-                        mixed = mixed if keep is None else mixed[keep]
+                        mixed = m[i0:i1] if keep is None else m[i0:i1][keep]
                     timer.add("mixed", t)
                 t = _now()
                 ang = beam_angles(sub.start_angle_deg, sub.step_deg, sub.ranges_mm.shape[1])
-                cloud = georeference(sid, sc.role or "profile", sub.scan,
-                                     t_core if keep is None else t_core[keep],
-                                     sub.ranges_mm, ang, sub.scan_freq_hz, poses, sc.rotation,
-                                     sc.lever_arm_m, rssi=sub.rssi, mixed=mixed)
+                cloud = georeference(sid, sc.role or "profile", sub.scan, t_sub, sub.ranges_mm, ang,
+                                     sub.scan_freq_hz, poses, sc.rotation, sc.lever_arm_m,
+                                     rssi=sub.rssi, mixed=mixed)
                 # beams past a shorter scan's own count are padding, not echoes
                 nb = np.asarray(sub.n_beams)
                 if np.any(nb < cloud.valid.shape[1]):
