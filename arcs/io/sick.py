@@ -1157,7 +1157,10 @@ def read_sick_index(path: str | os.PathLike) -> ScanIndex:
     bounded by streaming the file in chunks.
     """
     memo: list = []
-    parts = list(_iter_decoded(path, 64 << 20, index_only=True, memo_out=memo))
+    # 8 MB blocks: under glibc's largest mmap threshold (32 MB), so each
+    # block's buffer reuses freed heap instead of faulting in fresh pages
+    # (64 MB blocks spent a third of the pass in page faults)
+    parts = list(_iter_decoded(path, 8 << 20, index_only=True, memo_out=memo))
     st = SickStats()
     for p in parts:
         st.add(p.stats)
