@@ -271,6 +271,9 @@ class _PointStore:
             if r[1] < s0 or r[0] > s1:
                 continue
             a = self._load(r)
+            if r[0] >= s0 and r[1] <= s1:
+                parts.append(a)
+                continue
             s = a["sh"] + a["ds"]
             parts.append(a[(s >= s0) & (s <= s1)])
         return np.concatenate(parts) if parts else np.zeros(0, _OV_DTYPE)
@@ -301,9 +304,14 @@ class _RoadBuffer:
         self.occ = np.zeros(0, np.int64)     # 1 m bins of overhead sh seen so far
 
     def add(self, sh, v, h, overhead_sh, front_sh: float) -> None:
-        if np.size(overhead_sh):
-            ob = np.unique(np.floor(overhead_sh[np.isfinite(overhead_sh)]).astype(np.int64))
-            self.occ = np.union1d(self.occ, ob)
+        osh = np.asarray(overhead_sh, float)
+        osh = osh[np.isfinite(osh)]
+        if osh.size:
+            b = np.floor(osh).astype(np.int64)
+            b0 = int(b.min())
+            seen = np.zeros(int(b.max()) - b0 + 1, bool)
+            seen[b - b0] = True
+            self.occ = np.union1d(self.occ, np.flatnonzero(seen) + b0)
         if np.size(sh):
             self.pending.append((float(np.nanmax(sh)), sh, v, h))
         while self.pending and self.pending[0][0] < front_sh - self.lag:
@@ -483,7 +491,7 @@ class Analyser:
             if n_rec:
                 # what finish() reads, no more: overhead points are most of what
                 # a long survey keeps (a tunnel fills the detail scanner)
-                s_rec = fr.project(c.xyz[ri[rec], bi[rec]], c_scan_s[ri[rec]])
+                s_rec = fr.project(c.xyz, c_scan_s[ri[rec]], sel=ri[rec] * c.shape[1] + bi[rec])
                 a = np.empty(n_rec, _OV_DTYPE)
                 a["sensor"] = k
                 a["sh"] = csh[rec]

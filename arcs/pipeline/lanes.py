@@ -302,6 +302,32 @@ def _back_start(sc_s, vis, a, die_m):
 
 
 @njit(cache=True)
+def _nearest_row(xs, q):
+    """Index of the nearest of the (time-ordered, mostly increasing)
+    cross-section chainages ``xs`` to every query; of two equally near the
+    lower.  A binary search per query, as np.searchsorted."""
+    n = xs.size
+    out = np.empty(q.size, np.int64)
+    for k in range(q.size):
+        x = q[k]
+        lo_i = 0
+        hi_i = n
+        if x != x:                         # NaN sorts last
+            lo_i = n
+        while lo_i < hi_i:                 # searchsorted(xs, x, side="left")
+            mid = (lo_i + hi_i) >> 1
+            if xs[mid] < x:
+                lo_i = mid + 1
+            else:
+                hi_i = mid
+        i = min(max(lo_i, 1), max(n - 1, 1))
+        lo = min(max(i - 1, 0), n - 1)
+        hi = min(max(i, 0), n - 1)
+        out[k] = hi if abs(xs[hi] - x) < abs(xs[lo] - x) else lo
+    return out
+
+
+@njit(cache=True)
 def _lane_kernel(bounds, rows, v):
     """LaneModel.lane_of per place: the number of boundaries of its
     cross-section left of (>=) it, when it lies between the outermost two."""
@@ -356,12 +382,9 @@ class LaneModel:
 
     def row(self, sh):
         """Index of the cross-section nearest to chainages ``sh``."""
-        i = np.searchsorted(self.sh, sh)
-        i = np.clip(i, 1, max(self.sh.size - 1, 1))
-        lo = np.clip(i - 1, 0, self.sh.size - 1)
-        hi = np.clip(i, 0, self.sh.size - 1)
-        pick_hi = np.abs(self.sh[hi] - sh) < np.abs(self.sh[lo] - sh)
-        return np.where(pick_hi, hi, lo)
+        sh = np.asarray(sh, float)
+        return _nearest_row(np.ascontiguousarray(self.sh, float),
+                            np.ascontiguousarray(sh).reshape(-1)).reshape(sh.shape)
 
     def lane_of(self, sh, v):
         """Lane number (1 = leftmost) of places (sh, v); 0 outside the road.

@@ -100,30 +100,39 @@ class PathFrame:
         return np.interp(t, self.t_traj, self.s_traj)
 
     # -- projection ---------------------------------------------------------
-    def project(self, xyz, s0, iters: int = 3):
+    @staticmethod
+    def _points(xyz, s0, sel):
+        xyz = np.asarray(xyz, float)
+        flat = np.ascontiguousarray(xyz.reshape(-1, 3))
+        if sel is None:
+            shape = xyz.shape[:-1]
+            sel = np.arange(flat.shape[0])
+        else:
+            sel = np.ascontiguousarray(sel, np.int64).reshape(-1)
+            shape = sel.shape
+        s0 = np.ascontiguousarray(np.broadcast_to(np.asarray(s0, float), shape)).reshape(-1)
+        return flat, sel, s0, shape
+
+    def project(self, xyz, s0, iters: int = 3, sel=None):
         """Contract chainage ``s`` of survey points ``xyz`` (..., 3).
 
         Newton steps on ``(xyz - P(s)) . T(s) = 0`` from the guess ``s0``
         (compiled: the same arithmetic as :meth:`pos` and :meth:`tangent`,
         with the path segment found by a short walk from the previous point's).
+        With ``sel`` (n,) only the points ``xyz.reshape(-1, 3)[sel]`` (read in
+        place, not copied), and ``s0`` is per selected point.
         """
-        xyz = np.asarray(xyz, float)
-        shape = xyz.shape[:-1]
-        s0 = np.broadcast_to(np.asarray(s0, float), shape)
-        s0 = np.ascontiguousarray(s0).reshape(-1)
-        s = _project_3d(self.s, self.p, self.T, self._sl_p, self._sl_T,
-                        np.ascontiguousarray(xyz.reshape(-1, 3)), s0, iters)
+        flat, sel, s0, shape = self._points(xyz, s0, sel)
+        s = _project_3d(self.s, self.p, self.T, self._sl_p, self._sl_T, flat, sel, s0, iters)
         return s.reshape(shape)
 
-    def project_h(self, xyz, s0, iters: int = 3):
+    def project_h(self, xyz, s0, iters: int = 3, sel=None):
         """Chainage ``sh`` of the vertical cross-section containing ``xyz``,
-        lateral ``v`` (m, left positive) and height ``h`` above the path (m)."""
-        xyz = np.asarray(xyz, float)
-        shape = xyz.shape[:-1]
-        s0 = np.broadcast_to(np.asarray(s0, float), shape)
-        s0 = np.ascontiguousarray(s0).reshape(-1)
-        s, v, h = _project_h(self.s, self.p, self.T, self.Th, self._sl_p, self._sl_Th,
-                             np.ascontiguousarray(xyz.reshape(-1, 3)), s0, iters)
+        lateral ``v`` (m, left positive) and height ``h`` above the path (m);
+        ``sel`` as in :meth:`project`."""
+        flat, sel, s0, shape = self._points(xyz, s0, sel)
+        s, v, h = _project_h(self.s, self.p, self.T, self.Th, self._sl_p, self._sl_Th, flat, sel,
+                             s0, iters)
         return s.reshape(shape), v.reshape(shape), h.reshape(shape)
 
     def to_survey(self, sh, v, h=0.0):
@@ -147,13 +156,15 @@ class PathFrame:
 # Written out flat: helper calls with array arguments cost ~10x here.
 
 @njit(cache=True)
-def _project_3d(xp, P, T, Psl, Tsl, xyz, s0, iters):
-    """PathFrame.project, point by point (see the comment above)."""
-    m = xyz.shape[0]
+def _project_3d(xp, P, T, Psl, Tsl, xyz, sel, s0, iters):
+    """PathFrame.project, point by point (see the comment above); point i
+    is row ``sel[i]`` of ``xyz``."""
+    m = sel.size
     n = xp.size
     out = np.empty(m)
     j = 0
     for i in range(m):
+        k = sel[i]
         s = s0[i]
         if i == 0 or not abs(s - s0[i - 1]) < 1.0:     # a new guess far away: search it
             j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n - 2)
@@ -180,24 +191,26 @@ def _project_3d(xp, P, T, Psl, Tsl, xyz, s0, iters):
                 p1 = Psl[j, 1] * dd + P[j, 1]
                 p2 = Psl[j, 2] * dd + P[j, 2]
             nrm = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-            d = (xyz[i, 0] - p0) * (t0 / nrm)
-            d += (xyz[i, 1] - p1) * (t1 / nrm)
-            d += (xyz[i, 2] - p2) * (t2 / nrm)
+            d = (xyz[k, 0] - p0) * (t0 / nrm)
+            d += (xyz[k, 1] - p1) * (t1 / nrm)
+            d += (xyz[k, 2] - p2) * (t2 / nrm)
             s = s + d
         out[i] = s
     return out
 
 
 @njit(cache=True)
-def _project_h(xp, P, T, Th, Psl, Thsl, xyz, s0, iters):
-    """PathFrame.project_h, point by point (see the comment above)."""
-    m = xyz.shape[0]
+def _project_h(xp, P, T, Th, Psl, Thsl, xyz, sel, s0, iters):
+    """PathFrame.project_h, point by point (see the comment above); point i
+    is row ``sel[i]`` of ``xyz``."""
+    m = sel.size
     n = xp.size
     out_s = np.empty(m)
     out_v = np.empty(m)
     out_h = np.empty(m)
     j = 0
     for i in range(m):
+        k = sel[i]
         s = s0[i]
         if i == 0 or not abs(s - s0[i - 1]) < 1.0:     # a new guess far away: search it
             j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n - 2)
@@ -227,14 +240,14 @@ def _project_h(xp, P, T, Th, Psl, Thsl, xyz, s0, iters):
             nrm = np.sqrt(t0 * t0 + t1 * t1)
             t0 = t0 / nrm
             t1 = t1 / nrm
-            d0 = xyz[i, 0] - p0
-            d1 = xyz[i, 1] - p1
+            d0 = xyz[k, 0] - p0
+            d1 = xyz[k, 1] - p1
             if it < iters:
                 s = s + (d0 * t0 + d1 * t1)
             else:
                 out_s[i] = s
                 out_v[i] = -d0 * t1 + d1 * t0
-                out_h[i] = xyz[i, 2] - p2
+                out_h[i] = xyz[k, 2] - p2
     return out_s, out_v, out_h
 
 def cloud_path_coords(frame: PathFrame, cloud: SensorCloud, with_s: bool = True):
@@ -283,12 +296,14 @@ def flat_path_coords(frame: PathFrame, cloud: SensorCloud, mask=None):
     scan_s : (S,) float64 chainage of each scan's cross-section (the Newton guess)
     """
     m = cloud.usable if mask is None else (cloud.usable & mask)
-    ri, bi = np.nonzero(m)
+    S, B = m.shape
+    flat = np.flatnonzero(m)
+    ri, bi = np.divmod(flat, B)
     scan_s = _scan_s(frame, cloud)
     if ri.size == 0:
         z = np.zeros(0)
         return ri, bi, z, z.copy(), z.copy(), scan_s
-    sh, v, h = frame.project_h(cloud.xyz[ri, bi], scan_s[ri])
+    sh, v, h = frame.project_h(cloud.xyz, scan_s[ri], sel=flat)
     return ri, bi, sh, v, h, scan_s
 
 
