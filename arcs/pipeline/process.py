@@ -40,6 +40,7 @@ from arcs.pipeline.trajectory import (
     PoseInterpolator,
     dead_reckon,
     path_elevation,
+    quat_times_matrix,
     ride_height,
     scan_relative_pitch,
     vehicle_attitude,
@@ -418,8 +419,7 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     order = np.flatnonzero(np.concatenate([[True], np.diff(t_can) > 0]))
     p_t = None if od.pressure_kpa is None else _clock._ns_to_s(od.pressure_t_ns) - _latency_s(session, odo_cfg)
     if imu.gyr is not None and np.isfinite(imu.gyr[att.index]).any():
-        from scipy.spatial.transform import Rotation
-        q_imu = (Rotation.from_quat(att.quat) * Rotation.from_matrix(imu_cfg.rotation)).as_quat()
+        q_imu = quat_times_matrix(att.quat, imu_cfg.rotation)
         yaw_rate = yaw_rate_from_gyro(att.t, q_imu, imu.gyr[att.index])
     else:
         yaw_rate = yaw_rate_from_quat(att.t, att.quat)
