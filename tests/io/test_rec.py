@@ -254,3 +254,60 @@ def test_every_flipped_bit_loses_at_most_one_record(tmp_path):
                                          if r.after_gap], (k, bit)
     finally:
         logging.disable(logging.NOTSET)
+
+
+def _blocks(path, nbytes=600, **kw):
+    with RecReader(path, mapped=True, **kw) as rd:
+        out = []
+        while (blk := rd.read_block(nbytes)) is not None:
+            out.append((blk[0], blk[1].tolist(), blk[2].tolist(), blk[3].tolist()))
+        return out, rd.stats, rd.crc_memo()
+
+
+def test_crc_memo_gives_the_same_records_without_checking_again(tmp_path, monkeypatch):
+    payloads = [bytes([i]) * (50 + 37 * i) for i in range(30)]
+    times = [1_700_000_000_000_000_000 + i * 1000 for i in range(30)]
+    p = _write(tmp_path / "a.rec", payloads, times)
+    raw = bytearray(p.read_bytes())
+    offs = _record_offsets(bytes(raw))
+    for i in (3, 4, 17):                  # two failures in a row and one alone
+        raw[offs[i] + 16 + 5] ^= 0x40
+    p.write_bytes(bytes(raw))
+    first, st1, memo = _blocks(p)
+    assert st1.crc_failures == 3 and memo.failures.tolist() == [offs[3], offs[4], offs[17]]
+    assert memo.checked_to > offs[-1]
+    # the second pass takes the verdicts from the memo: no CRC is computed
+    calls = []
+    import arcs.io.rec as rec_mod
+    real = rec_mod.zlib.crc32
+    monkeypatch.setattr(rec_mod.zlib, "crc32", lambda b, *a: calls.append(1) or real(b, *a))
+    second, st2, _ = _blocks(p, nbytes=333, crc_memo=memo)
+    assert not calls
+    assert b"".join(b[0] for b in second) == b"".join(b[0] for b in first)
+    assert st2.crc_failures == 3 and st2.crc_failure_offsets == st1.crc_failure_offsets
+
+
+def test_crc_memo_is_what_the_reader_trusts_and_only_for_the_same_file(tmp_path):
+    p = _write(tmp_path / "a.rec")
+    offs = _record_offsets(p.read_bytes())
+    _, _, memo = _blocks(p)
+    assert memo.failures.size == 0
+    # a memo that says record 2 failed makes the reader skip it: it is used
+    forged = type(memo)(memo.size, memo.mtime_ns, memo.checked_to, np.array([offs[2]]))
+    blocks, st, _ = _blocks(p, crc_memo=forged)
+    assert b"".join(b[0] for b in blocks) == PAYLOADS[0] + PAYLOADS[1] + PAYLOADS[3]
+    assert st.crc_failures == 1
+    # ... but not for a file that changed since (here its modification time)
+    st_ = p.stat()
+    import os
+    os.utime(p, ns=(st_.st_atime_ns, st_.st_mtime_ns + 1_000_000_000))
+    blocks, st, _ = _blocks(p, crc_memo=forged)
+    assert b"".join(b[0] for b in blocks) == b"".join(PAYLOADS) and st.crc_failures == 0
+    # records past the memo's end are checked as usual
+    short = type(memo)(memo.size, p.stat().st_mtime_ns, offs[2], np.zeros(0, np.int64))
+    raw = bytearray(p.read_bytes())
+    raw[offs[3] + 16] ^= 0x01
+    p.write_bytes(bytes(raw))
+    os.utime(p, ns=(st_.st_atime_ns, short.mtime_ns))
+    blocks, st, _ = _blocks(p, nbytes=10, crc_memo=short)
+    assert b"".join(b[0] for b in blocks) == b"".join(PAYLOADS[:3]) and st.crc_failures == 1

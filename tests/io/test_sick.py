@@ -533,3 +533,70 @@ def test_cola_a_stream_is_a_clear_error(caplog):
     with caplog.at_level(logging.WARNING):
         s = sick.decode_stream(b"\x00" * 50, [50], [0], [], path="b.rec")
     assert len(s) == 0 and s.stats.garbage_bytes == 50 and "no CoLa-B telegram" in caplog.text
+
+
+def _sparse_stream(path, s=40, b=61, seed=5):
+    """Scans of which most hold no echo at all (a detail scanner outside
+    structures), in two layouts (the second with a 16-bit RSSI), cut into
+    records that do not follow the telegrams."""
+    rng = np.random.default_rng(seed)
+    dist = np.zeros((s, b), np.uint16)
+    some = rng.random(s) < 0.3
+    some[[0, 7]] = True
+    dist[some] = rng.integers(0, 3000, (some.sum(), b))
+    dist[7, :] = 0
+    dist[7, 30] = 1200                     # one echo is enough
+    tc = np.arange(s)
+    t = 5_000_000 + tc * 2700
+    half = s // 2
+    parts = []
+    for lo, hi, bits in ((0, half, 8), (half, s, 16)):
+        parts.append(sick.encode_scans(
+            telegram_counter=tc[lo:hi], scan_counter=tc[lo:hi], time_since_startup_us=t[lo:hi],
+            time_of_transmission_us=t[lo:hi] + 500, scan_freq_hz=370, meas_freq_hz=259000,
+            start_angle_deg=55, step_deg=0.1, dist1=dist[lo:hi], dist_scale=0.5,
+            rssi1=rng.integers(0, 200, (hi - lo, b)), rssi_bits=bits))
+    data = b"".join(parts)
+    write_rec(path, chunked(data, range(333, len(data), 777)))
+    return dist
+
+
+@pytest.mark.parametrize("chunk_scans", [1, 5, 64])
+def test_iter_sick_skip_empty_keeps_exactly_the_scans_with_an_echo(tmp_path, chunk_scans):
+    dist = _sparse_stream(tmp_path / "d.rec")
+    ref = sick.read_sick(tmp_path / "d.rec")
+    keep = (dist != 0).any(axis=1)
+    assert 0 < keep.sum() < len(ref)
+    parts = list(sick.iter_sick(tmp_path / "d.rec", chunk_scans=chunk_scans, skip_empty=True))
+    # every decoded scan is counted, kept or not, so a reader knows how far it is
+    assert sum(p.stats.scans for p in parts) == len(ref)
+    got = np.concatenate([p.scan for p in parts])
+    np.testing.assert_array_equal(got, np.flatnonzero(keep))
+    for name in ("host_time_ns", "device_time_us", "transmit_time_us", "telegram_counter",
+                 "scan_counter", "scan_freq_hz", "start_angle_deg", "step_deg", "n_beams",
+                 "serial_number"):
+        np.testing.assert_array_equal(np.concatenate([getattr(p, name) for p in parts]),
+                                      getattr(ref, name)[keep], err_msg=name)
+    rows = np.concatenate([p.ranges_mm for p in parts])
+    np.testing.assert_array_equal(rows, ref.ranges_mm[keep])
+    np.testing.assert_array_equal(np.concatenate([p.rssi for p in parts]), ref.rssi[keep])
+    for p in parts:
+        assert p.channels["DIST1"] is p.ranges_mm
+    assert max(p.rssi_bits for p in parts) == 16
+
+
+def test_read_sick_index_memo_lets_iter_sick_skip_the_crc(tmp_path, monkeypatch):
+    _sparse_stream(tmp_path / "d.rec")
+    raw = bytearray((tmp_path / "d.rec").read_bytes())
+    raw[-300] ^= 0x08                      # a record with a bad CRC near the end
+    (tmp_path / "d.rec").write_bytes(bytes(raw))
+    idx = sick.read_sick_index(tmp_path / "d.rec")
+    assert idx.crc_memo is not None and idx.crc_memo.failures.size == 1
+    ref = list(sick.iter_sick(tmp_path / "d.rec", chunk_scans=8))
+    import arcs.io.rec as rec_mod
+    monkeypatch.setattr(rec_mod.zlib, "crc32", lambda *a: pytest.fail("CRC computed again"))
+    got = list(sick.iter_sick(tmp_path / "d.rec", chunk_scans=8, crc_memo=idx.crc_memo))
+    np.testing.assert_array_equal(np.concatenate([p.scan for p in got]), idx.scan)
+    np.testing.assert_array_equal(np.concatenate([p.ranges_mm for p in got]),
+                                  np.concatenate([p.ranges_mm for p in ref]))
+    assert sum(p.stats.crc_failures for p in got) == 1

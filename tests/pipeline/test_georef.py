@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from arcs.pipeline.georef import beam_angles, beam_times, georeference, georeference_exact
+from arcs.pipeline.georef import (
+    beam_angles,
+    beam_times,
+    georeference,
+    georeference_exact,
+    rows_with_echo,
+    sensor_origins,
+)
 from arcs.pipeline.odometry import Odometry
 from arcs.pipeline.trajectory import PoseInterpolator, dead_reckon, vehicle_attitude
 from arcs.session import rot_rpy
@@ -80,3 +87,28 @@ def test_no_echo_and_out_of_span_are_invalid():
 def test_varying_layout_angles():
     a = beam_angles([-45.0, -40.0], [0.5, 0.25], 3)
     np.testing.assert_allclose(np.degrees(a), [[-45, -44.5, -44], [-40, -39.75, -39.5]])
+
+
+def test_rows_with_echo_are_the_scans_that_can_give_a_point():
+    poses, t0 = _poses()
+    R_vs, lever = rot_rpy(np.radians([90.0, 0.0, -90.0])), np.array([-0.9, 0.19, 2.33])
+    rng = np.zeros((6, 5))
+    rng[1, 2] = 1200.0              # an echo
+    rng[2, 0] = 30.0                # closer than the front window: no point
+    rng[3, 4] = 300_000.0           # beyond max_range_m
+    rng[4, 4] = 900.0               # in the padding of a 4-beam scan
+    rng[5, :] = np.nan
+    nb = np.array([5, 5, 5, 5, 4, 5])
+    keep = rows_with_echo(rng, nb)
+    assert keep.tolist() == [False, True, False, False, False, False]
+    assert rows_with_echo(rng)[4] and rows_with_echo(rng, max_range_m=400.0)[3]
+    # exactly the scans whose cloud holds a valid beam
+    angles = beam_angles(np.zeros(6), np.ones(6), 5)
+    t_scan = t0 + 1.0 + np.arange(6) / 370.0
+    c = georeference("d", "detail", np.arange(6), t_scan, rng, angles, np.full(6, 370.0), poses,
+                     R_vs, lever)
+    c.valid &= np.arange(5)[None, :] < nb[:, None]
+    assert c.valid.any(axis=1).tolist() == keep.tolist()
+    # the sensor origin of every scan, as the cloud has it
+    np.testing.assert_array_equal(sensor_origins(t_scan, poses, lever), c.origin)
+    assert sensor_origins(np.zeros(0), poses, lever).shape == (0, 3)

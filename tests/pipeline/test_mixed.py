@@ -576,3 +576,61 @@ def test_surface_rule_keeps_mixed_pixels_at_a_depth_edge():
     m, cand = detect_mixed(r[None], rem[None], STEP, cfg, return_candidates=True)
     assert cand[0, 40] and m[0, 40]
     assert m.sum() == 1
+
+
+def test_gate_implausible_is_the_three_gates_beam_by_beam():
+    """The one-pass gate against the gates written out with numpy."""
+    rng = np.random.default_rng(11)
+    r = rng.uniform(-100.0, 90_000.0, (40, 97))            # mm, with some out of range
+    r[rng.random(r.shape) < 0.2] = 0.0
+    r[rng.random(r.shape) < 0.02] = np.nan
+    r[rng.random(r.shape) < 0.02] = np.inf
+    r[rng.random(r.shape) < 0.05] = 30.0                   # mm: below the 0.05 m limit
+    rssi = rng.integers(0, 256, r.shape).astype(np.float32)
+    for bits, sw in ((8, {}), (8, {"gate_dazzle": False}), (16, {"gate_range": False}),
+                     (8, {"gate_no_echo": False})):
+        cfg = config_for("profile", sw)
+        ss = _scanset(r * 1e-3, rssi, bits=bits)
+        with np.errstate(invalid="ignore"):
+            ref = np.zeros(r.shape, bool)
+            if cfg.gate_no_echo:
+                ref |= ~(r > 0) | ~np.isfinite(r)
+            if cfg.gate_range:
+                ref |= (r > 0) & ((r * 1e-3 < cfg.min_range_m) | (r * 1e-3 > cfg.max_range_m))
+            if cfg.gate_dazzle:
+                ref |= rssi >= 2 ** bits - 1
+        np.testing.assert_array_equal(gate_implausible(ss, config=cfg), ref)
+    ss.rssi = None                          # no RSSI: no dazzle gate
+    bad = gate_implausible(ss, config=config_for("profile"))
+    assert not bad[np.isfinite(r) & (r * 1e-3 >= 0.05) & (r * 1e-3 <= 80.0)].any()
+
+
+def test_flag_mixed_filters_each_scan_on_its_own(sim_session):
+    """SCAN_CONTEXT = 0: the mask of a scan does not depend on the other scans
+    given with it, so the orchestrator may leave out the scans without an
+    echo; a precomputed gate gives the same mask."""
+    from arcs.io.sick import read_sick
+    from arcs.pipeline import mixed
+    from arcs.session import load_session
+
+    assert mixed.SCAN_CONTEXT == 0
+    sess = load_session(sim_session)
+    rng = np.random.default_rng(2)
+    for sensor in sess.by_kind("sick-lmdscandata"):
+        ss = read_sick(sess.path(sensor))
+        cfg = sess.sensor(sensor.id)
+        whole = flag_mixed(ss, cfg)
+        assert whole.any()
+        bad = gate_implausible(ss, cfg)
+        np.testing.assert_array_equal(flag_mixed(ss, cfg, implausible=bad), whole)
+        rows = np.flatnonzero(rng.random(len(ss)) < 0.4)
+        sub = SimpleNamespace(sensor=ss.sensor, ranges_mm=ss.ranges_mm[rows], rssi=ss.rssi[rows],
+                              rssi_bits=ss.rssi_bits, step_deg=ss.step_deg[rows])
+        np.testing.assert_array_equal(flag_mixed(sub, cfg), whole[rows])
+        # scans with no beam to filter are skipped and flag nothing
+        empty = SimpleNamespace(sensor=ss.sensor, ranges_mm=np.zeros((3, ss.ranges_mm.shape[1])),
+                                rssi=np.zeros((3, ss.ranges_mm.shape[1]), np.float32),
+                                rssi_bits=ss.rssi_bits, step_deg=ss.step_deg[:3])
+        m, cand = detect_mixed(empty.ranges_mm, empty.rssi, np.radians(empty.step_deg),
+                               config_for(cfg.role), return_candidates=True)
+        assert not m.any() and not cand.any()

@@ -452,3 +452,96 @@ def test_implausible_returns_are_noise_in_points(sample_session, tmp_path):
     q = json.loads((tmp_path / "o" / "quality.json").read_text())
     assert q["timings"]["cpu_georef"] > 0 and q["timings"]["cpu_read"] > 0
     assert res.results["structures"]
+
+
+def test_skipping_scans_without_an_echo_changes_no_output(synth, tmp_path):
+    """The detail scanner sees nothing outside the ceiling: its empty scans
+    are not decoded, filtered or georeferenced, and every output is the
+    same as when they are."""
+    import pyarrow.parquet as pq
+
+    from arcs.io.sick import read_sick
+    from arcs.pipeline.process import ProcessOptions, process_session
+
+    det = read_sick(synth / "lms4000.rec")
+    empty = ~(det.ranges_mm > 0).any(axis=1)
+    assert 0.3 < empty.mean() < 0.95
+    out = {}
+    for skip in (True, False):
+        out[skip] = process_session(synth, tmp_path / str(skip), ProcessOptions(
+            points=True, report=False, pdf=False, quiet=True, clearance=False, chunk_seconds=2.3,
+            reader_chunk_scans=70, skip_empty_scans=skip))
+    a = pq.read_table(tmp_path / "True" / "points.parquet")
+    b = pq.read_table(tmp_path / "False" / "points.parquet")
+    assert a.num_rows == b.num_rows > 0 and a.equals(b)
+    assert (tmp_path / "True" / "model.ply").read_bytes() == (tmp_path / "False" / "model.ply").read_bytes()
+    assert out[True].quality["streams"] == out[False].quality["streams"]
+
+
+class _Recorder:
+    """A clearance analyser that records what the orchestrator gives it."""
+
+    calls: list = []
+
+    def __init__(self, session, traj, options):
+        type(self).calls = []
+
+    def finish(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(structures=[], details=None)
+
+
+class _WithScans(_Recorder):
+    def add_chunk(self, clouds, scans=None):
+        self.calls.append((clouds, scans))
+
+
+class _WithoutScans(_Recorder):
+    def add_chunk(self, clouds):
+        self.calls.append((clouds, None))
+
+
+def test_analyser_gets_every_scans_time_and_origin_and_only_clouds_with_echoes(synth, tmp_path,
+                                                                                monkeypatch):
+    from arcs.io.sick import read_sick
+    from arcs.pipeline import clearance
+    from arcs.pipeline.process import ProcessOptions, process_session
+
+    opts = dict(points=False, report=False, pdf=False, quiet=True, chunk_seconds=1.9,
+                reader_chunk_scans=60)
+    monkeypatch.setattr(clearance, "Analyser", _WithoutScans)
+    process_session(synth, tmp_path / "all", ProcessOptions(**opts))
+    full = _WithoutScans.calls
+    monkeypatch.setattr(clearance, "Analyser", _WithScans)
+    process_session(synth, tmp_path / "some", ProcessOptions(**opts))
+    some = _WithScans.calls
+    assert len(full) == len(some)
+    n_scans = {"lms111": len(read_sick(synth / "lms111.rec")), "lms4000": len(read_sick(synth / "lms4000.rec"))}
+    t_all = {k: [] for k in n_scans}
+    seen_empty = False
+    for (cf, _), (cs, scans) in zip(full, some, strict=True):
+        assert set(scans) <= set(n_scans)
+        for sid, cloud in cf.items():
+            # an analyser without scans= gets every scan of the window
+            t0, origin = scans[sid]
+            np.testing.assert_array_equal(cloud.t[:, 0], t0)
+            np.testing.assert_array_equal(cloud.origin, origin)
+            t_all[sid].append(t0)
+            has = cloud.valid.any(axis=1) | cloud.extra["noise"].any(axis=1)
+            if sid not in cs:
+                assert not has.any()
+                seen_empty = True
+                continue
+            c = cs[sid]
+            assert len(c.scan) > 0
+            # ... the other only the scans with an echo, the same rows to the bit
+            rows = np.searchsorted(cloud.scan, c.scan)
+            assert np.isin(np.flatnonzero(has), rows).all()
+            for name in ("t", "xyz", "range_m", "remission", "valid", "mixed", "cls", "origin"):
+                np.testing.assert_array_equal(getattr(c, name), getattr(cloud, name)[rows], err_msg=name)
+            np.testing.assert_array_equal(c.origin, origin[rows])
+    assert seen_empty
+    for sid, n in n_scans.items():
+        assert sum(x.size for x in t_all[sid]) == n
+        assert np.all(np.diff(np.concatenate(t_all[sid])) > 0)

@@ -163,3 +163,99 @@ def test_scan_relative_pitch_from_the_road_beside_the_vehicle():
     # no road beside the vehicle: NaN, not a number
     th, _ = scan_relative_pitch(np.zeros((1, 541)), phi, r_vs, lever)
     assert np.isnan(th[0])
+
+
+def test_compiled_quaternions_are_scipys_to_the_bit():
+    """Slerp, composition with a mounting and matrices: the same numbers as
+    scipy's Rotation/Slerp (the poses of every point depend on them)."""
+    from scipy.spatial.transform import Slerp
+
+    from arcs.pipeline.trajectory import _matrix, _Slerp, quat_times_matrix
+
+    rng = np.random.default_rng(4)
+    n = 3000
+    t = 1.7e9 + np.cumsum(rng.uniform(0.003, 0.005, n))
+    ang = np.column_stack([0.02 * np.sin(t * 3.1), 0.01 * np.sin(t * 1.3), np.cumsum(rng.normal(0, 0.01, n))])
+    q = Rotation.from_euler("xyz", ang).as_quat() * rng.uniform(0.8, 1.2, (n, 1))   # not unit
+    q[::7] *= -1.0                                                              # both covers
+    q[5] = q[4]                                                                 # no motion
+    ref = Slerp(t, Rotation.from_quat(q))
+    tq = np.sort(np.concatenate([rng.uniform(t[0], t[-1], 20000), t[:50], t[-3:]]))
+    got = _Slerp(t, q).quat(tq)
+    np.testing.assert_array_equal(got, ref(tq).as_quat())
+    np.testing.assert_array_equal(_matrix(got), ref(tq).as_matrix())
+    mount = rot_rpy(np.radians([1.5, -2.0, 179.0]))
+    np.testing.assert_array_equal(quat_times_matrix(q, mount),
+                                  (Rotation.from_quat(q) * Rotation.from_matrix(mount)).as_quat())
+    with pytest.raises(ValueError, match="within the range"):
+        _Slerp(t, q).quat([t[0] - 1.0])
+    with pytest.raises(ValueError, match="increasing"):
+        _Slerp(t[::-1], q)
+
+
+def _relative_pitch_reference(ranges_mm, angle_rad, R, lev, lo=0.3, hi=4.0, gate=0.15, min_beams=3,
+                              fit_gate=0.05):
+    """scan_relative_pitch written with numpy (medians, two least-squares refits)."""
+    import warnings
+
+    r = np.asarray(ranges_mm, dtype=np.float64) * 1e-3
+    a = np.broadcast_to(angle_rad, r.shape)
+    cx, sy = r * np.cos(a), r * np.sin(a)
+    x = R[0, 0] * cx + R[0, 1] * sy + lev[0]
+    y = R[1, 0] * cx + R[1, 1] * sy + lev[1]
+    z = R[2, 0] * cx + R[2, 1] * sy + lev[2]
+    ok = (r > 0) & (np.abs(z) < gate)
+    out = []
+    for side in (y > 0, y < 0):
+        m = ok & side & (np.abs(y) >= lo) & (np.abs(y) <= hi)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = [np.nanmedian(np.where(m, v, np.nan), axis=1) for v in (z, y, x)]
+        out.append((np.where(m.sum(1) >= min_beams, med[0], np.nan), med[1], med[2]))
+    (zl, yl, xl), (zr, yr, xr) = out
+    with np.errstate(all="ignore"):
+        a1 = (zr - zl) / (yr - yl)
+        a0 = zl - a1 * yl
+        band = ok & (np.abs(y) >= lo) & (np.abs(y) <= hi)
+        for _ in range(2):
+            w = (band & (np.abs(z - (a0[:, None] + a1[:, None] * y)) < fit_gate)).astype(float)
+            n, sy_, sz = w.sum(1), (w * y).sum(1), (w * z).sum(1)
+            den = n * (w * y * y).sum(1) - sy_ * sy_
+            a1 = (n * (w * y * z).sum(1) - sy_ * sz) / den
+            a0 = (sz - a1 * sy_) / n
+        z0 = np.where(np.isfinite(zl) & np.isfinite(zr), a0, np.nan)
+        xs = 0.5 * (xl + xr)
+        th = np.arctan(-z0 / xs)
+    return np.where(np.isfinite(th) & (np.abs(xs) >= 0.3), th, np.nan), xs
+
+
+def test_scan_relative_pitch_compiled_matches_numpy_on_noisy_roads():
+    from arcs.pipeline.trajectory import scan_relative_pitch
+
+    rng = np.random.default_rng(9)
+    lever = np.array([-0.9, -0.45, 2.30])
+    r_vs = rot_rpy(np.radians([90.0, 0.0, -90.0]))
+    phi = np.radians(-45.0 + 0.5 * np.arange(541))
+    d_v = np.column_stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)]) @ r_vs.T
+    rows = []
+    for _ in range(60):
+        n = np.array([np.tan(rng.uniform(-0.01, 0.01)), rng.uniform(-0.04, 0.04), 1.0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = -(lever @ n) / (d_v @ n)
+        r = np.where((r > 0) & (r < 20) & ((d_v @ n) < 0), r, 0.0)
+        r = np.where(r > 0, r + rng.normal(0, 0.01, r.size), 0.0)
+        r[rng.random(r.size) < 0.3] = 0.0                                   # lost echoes
+        r[rng.random(r.size) < 0.02] = rng.uniform(0.5, 5.0)                # kerbs, cars
+        rows.append(np.round(r * 1e3))
+    ranges = np.array(rows)
+    ranges[3] = 0.0                                                          # nothing seen
+    ranges[4, :270] = 0.0                                                    # one side only
+    th, xs = scan_relative_pitch(ranges, phi, r_vs, lever)
+    th_ref, xs_ref = _relative_pitch_reference(ranges, phi, r_vs, lever)
+    np.testing.assert_array_equal(np.isnan(th), np.isnan(th_ref))
+    assert np.isnan(th[3]) and np.isnan(th[4]) and np.isfinite(th).sum() > 50
+    np.testing.assert_allclose(th, th_ref, rtol=0, atol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(xs, xs_ref, rtol=0, atol=1e-12, equal_nan=True)
+    # per-scan layouts (S, B) give the same
+    th2, _ = scan_relative_pitch(ranges, np.broadcast_to(phi, ranges.shape), r_vs, lever)
+    np.testing.assert_array_equal(th2, th)
