@@ -47,6 +47,7 @@ from arcs.errors import ConfigError
 from arcs.pipeline import lanes as _lanes
 from arcs.pipeline import road as _road
 from arcs.pipeline import structures as _structures
+from arcs.pipeline.neighbours import SweepIndex
 from arcs.pipeline.types import CLS_MARKING, CLS_OVERHEAD, SensorCloud, Trajectory
 
 __all__ = ["Analyser", "Analysis", "write_details", "DEFAULTS"]
@@ -139,6 +140,15 @@ def _blind_edges(road, v, o_v, o_h):
     return lo, hi
 
 
+def _set_flat(arr, flat_idx, value) -> None:
+    """arr.reshape(-1)[flat_idx] = value, also when arr is not contiguous
+    (where reshape would write into a copy)."""
+    if arr.flags.c_contiguous:
+        arr.reshape(-1)[flat_idx] = value
+    else:
+        arr[np.unravel_index(flat_idx, arr.shape)] = value
+
+
 def _role_of(session, sid):
     try:
         return session.sensor(sid).role or "detail"
@@ -207,9 +217,10 @@ class _Store:
 
 
 # overhead points as kept between add_chunk and finish: chainage in float64,
-# the rest in float32 (0.5 um at 10 m) to halve what a long survey holds
-_OV_DTYPE = np.dtype([("sensor", np.int8), ("sh", np.float64), ("ds", np.float32),
-                      ("v", np.float32), ("h", np.float32), ("hq", np.float32)])
+# the rest in float32 (0.5 um at 10 m) to halve what a long survey holds;
+# one contiguous array per field (fields are read whole, never per point)
+_OV_FIELDS = (("sensor", np.int8), ("sh", np.float64), ("ds", np.float32), ("v", np.float32),
+              ("h", np.float32), ("hq", np.float32))
 
 
 class _PointStore:
@@ -220,51 +231,64 @@ class _PointStore:
     structures are is known only once the lane model (which needs the whole
     drive) is: so the points wait, on disk once they pass ``budget_mb``
     (a tunnel fills the detail scanner with ~200 000 points per second).
+    A record is a dict of the :data:`_OV_FIELDS` arrays.
     """
 
     def __init__(self, budget_mb: float, folder=None):
         self.budget = float(budget_mb) * 1e6
         self.folder = folder
         self._tmp = None
-        self.records: list = []     # [s_lo, s_hi, array or path]
+        self.records: list = []     # [s_lo, s_hi, dict of arrays or path]
         self.in_memory = 0
         self.n = 0
         self.spilled = 0
 
-    def add(self, rec: np.ndarray) -> None:
-        if rec.size == 0:
+    @staticmethod
+    def _nbytes(rec) -> int:
+        return sum(a.nbytes for a in rec.values())
+
+    def add(self, **fields) -> None:
+        rec = {name: np.ascontiguousarray(fields[name], dtype) for name, dtype in _OV_FIELDS}
+        n = rec["sh"].size
+        if n == 0:
             return
         s = rec["sh"] + rec["ds"]
         self.records.append([float(s.min()), float(s.max()), rec])
-        self.in_memory += rec.nbytes
-        self.n += rec.size
+        self.in_memory += self._nbytes(rec)
+        self.n += n
         while self.in_memory > self.budget:
-            self._spill_oldest()
+            if not self._spill_oldest():
+                break
 
-    def _spill_oldest(self) -> None:
+    def _spill_oldest(self) -> bool:
         import tempfile
 
-        if self._tmp is None:
-            self._tmp = tempfile.TemporaryDirectory(prefix="arcs-overhead-", dir=self.folder)
         for r in self.records:
-            if isinstance(r[2], np.ndarray):
-                path = Path(self._tmp.name) / f"rec{id(r)}_{self.spilled}.npy"
-                np.save(path, r[2])
-                self.in_memory -= r[2].nbytes
-                self.spilled += r[2].nbytes
+            if isinstance(r[2], dict):
+                if self._tmp is None:
+                    self._tmp = tempfile.TemporaryDirectory(prefix="arcs-overhead-", dir=self.folder)
+                path = Path(self._tmp.name) / f"rec{len(self.records)}_{self.spilled}.npz"
+                np.savez(path, **r[2])
+                nb = self._nbytes(r[2])
+                self.in_memory -= nb
+                self.spilled += nb
                 r[2] = path
-                return
-        self.in_memory = 0
+                return True
+        return False
 
-    def _load(self, r):
-        return r[2] if isinstance(r[2], np.ndarray) else np.load(r[2])
+    @staticmethod
+    def _load(r):
+        if isinstance(r[2], dict):
+            return r[2]
+        with np.load(r[2]) as z:
+            return {k: z[k] for k in z.files}
 
     def __iter__(self):
         """Every record, in order (loaded one at a time)."""
         for r in self.records:
             yield self._load(r)
 
-    def select(self, s0: float, s1: float) -> np.ndarray:
+    def select(self, s0: float, s1: float) -> dict:
         """The points with contract chainage in [s0, s1], in order."""
         parts = []
         for r in self.records:
@@ -275,8 +299,11 @@ class _PointStore:
                 parts.append(a)
                 continue
             s = a["sh"] + a["ds"]
-            parts.append(a[(s >= s0) & (s <= s1)])
-        return np.concatenate(parts) if parts else np.zeros(0, _OV_DTYPE)
+            m = (s >= s0) & (s <= s1)
+            parts.append({k: x[m] for k, x in a.items()})
+        if not parts:
+            return {name: np.zeros(0, dtype) for name, dtype in _OV_FIELDS}
+        return {name: np.concatenate([p[name] for p in parts]) for name, _ in _OV_FIELDS}
 
     def close(self) -> None:
         self.records = []
@@ -421,13 +448,13 @@ class Analyser:
         # path coordinates of the usable beams only, then the (S, B) layout
         # the per-scan road and line stages walk
         S, B = P.shape
-        p_ri, p_bi, p_sh, p_v, p_h, p_scan_s = _road.flat_path_coords(fr, P)
+        p_ri, p_fl, p_sh, p_v, p_h, p_scan_s = _road.flat_path_coords(fr, P)
         sh = np.full((S, B), np.nan)
         v = np.full((S, B), np.nan)
         h = np.full((S, B), np.nan)
-        sh[p_ri, p_bi] = p_sh
-        v[p_ri, p_bi] = p_v
-        h[p_ri, p_bi] = p_h
+        sh.reshape(-1)[p_fl] = p_sh
+        v.reshape(-1)[p_fl] = p_v
+        h.reshape(-1)[p_fl] = p_h
         t0 = P.t[:, 0]
         o_sh, o_v, o_h = fr.project_h(P.origin, fr.chainage_at(t0))
         o_s = fr.project(P.origin, fr.chainage_at(t0))
@@ -451,7 +478,7 @@ class Analyser:
         cm = core[cand["scan"]]
         self.ln.add(xs=rowmap[cand["scan"][cm]], v=cand["v"][cm], sh=cand["sh"][cm],
                     width=cand["width"][cm])
-        rr = road[p_ri, p_bi] & core[p_ri]
+        rr = road.reshape(-1)[p_fl] & core[p_ri]
         road_pts = (p_sh[rr], p_v[rr], p_h[rr])
         over_sh = []
         self.sig_road.append(fit.sigma[core])
@@ -472,9 +499,9 @@ class Analyser:
             role = c.role
             k = self._sensor_index(sid, role)
             if c is P:
-                ri, bi, csh, cv, ch, c_scan_s = p_ri, p_bi, p_sh, p_v, p_h, p_scan_s
+                ri, fl, csh, cv, ch, c_scan_s = p_ri, p_fl, p_sh, p_v, p_h, p_scan_s
             else:
-                ri, bi, csh, cv, ch, c_scan_s = _road.flat_path_coords(fr, c)
+                ri, fl, csh, cv, ch, c_scan_s = _road.flat_path_coords(fr, c)
             if xs_sh_sorted.size == 0 or ri.size == 0:
                 continue
             ccore = core_of(c)
@@ -485,22 +512,17 @@ class Analyser:
             m = o["road_margin_m"]
             with np.errstate(invalid="ignore"):
                 over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
-            c.cls[ri[over], bi[over]] = CLS_OVERHEAD
+            _set_flat(c.cls, fl[over], CLS_OVERHEAD)
             rec = over & ccore[ri]
             n_rec = int(np.count_nonzero(rec))
             if n_rec:
                 # what finish() reads, no more: overhead points are most of what
                 # a long survey keeps (a tunnel fills the detail scanner)
-                s_rec = fr.project(c.xyz, c_scan_s[ri[rec]], sel=ri[rec] * c.shape[1] + bi[rec])
-                a = np.empty(n_rec, _OV_DTYPE)
-                a["sensor"] = k
-                a["sh"] = csh[rec]
-                a["ds"] = s_rec - csh[rec]
-                a["v"] = cv[rec]
-                a["h"] = ch[rec]
-                a["hq"] = hov[rec]
-                self.ovs.add(a)
-                over_sh.append(csh[rec])
+                s_rec = fr.project(c.xyz, c_scan_s[ri[rec]], sel=fl[rec])
+                sh_rec = csh[rec]
+                self.ovs.add(sensor=np.full(n_rec, k, np.int8), sh=sh_rec, ds=s_rec - sh_rec,
+                             v=cv[rec], h=ch[rec], hq=hov[rec])
+                over_sh.append(sh_rec)
             if c is P and n_rec:
                 # keep whole profile scans that see a structure (cross-section plots)
                 n_over = np.bincount(ri[rec], minlength=S)
@@ -741,7 +763,7 @@ class Analyser:
         cached = self._trees.get(key)
         if cached is None:     # one tree per structure and sensor, shared by its lanes
             P_s, P_v, P_h = ov["sh"][pts_idx], ov["v"][pts_idx], ov["h"][pts_idx]
-            cached = self._trees[key] = (P_s, P_v, P_h, cKDTree(np.c_[P_s / rs, P_v / rv]))
+            cached = self._trees[key] = (P_s, P_v, P_h, SweepIndex(np.c_[P_s / rs, P_v / rv]))
         P_s, P_v, P_h, tree = cached
         # a candidate with neighbours on the same object (the next beams of
         # its scan within a few beam spacings in 3D: a pole's side, a panel's

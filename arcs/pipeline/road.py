@@ -291,20 +291,21 @@ def flat_path_coords(frame: PathFrame, cloud: SensorCloud, mask=None):
 
     Returns
     -------
-    ri, bi : (n,) int64 row and beam of each point (row-major order)
+    ri, flat : (n,) int64 row of each point and its index into the
+        flattened (S * B) beams (row-major order)
     sh, v, h : (n,) float64 (m)
     scan_s : (S,) float64 chainage of each scan's cross-section (the Newton guess)
     """
     m = cloud.usable if mask is None else (cloud.usable & mask)
     S, B = m.shape
     flat = np.flatnonzero(m)
-    ri, bi = np.divmod(flat, B)
+    ri = flat // B
     scan_s = _scan_s(frame, cloud)
     if ri.size == 0:
         z = np.zeros(0)
-        return ri, bi, z, z.copy(), z.copy(), scan_s
+        return ri, flat, z, z.copy(), z.copy(), scan_s
     sh, v, h = frame.project_h(cloud.xyz, scan_s[ri], sel=flat)
-    return ri, bi, sh, v, h, scan_s
+    return ri, flat, sh, v, h, scan_s
 
 
 def _scan_s(frame: PathFrame, cloud: SensorCloud):
@@ -589,13 +590,17 @@ def local_fit(q_s, q_v, p_s, p_v, p_z, rad_s: float, rad_v: float, sigma: float,
         return a, se, n_used, rms
     if tree is None:
         tree = cKDTree(np.c_[np.asarray(p_s) / rad_s, np.asarray(p_v) / rad_v])
-    lists = tree.query_ball_point(np.c_[q_s / rad_s, q_v / rad_v], r=1.0)
-    counts = np.fromiter(map(len, lists), int, count=nq)
-    tot = int(counts.sum())
+    if hasattr(tree, "query_csr"):       # arcs.pipeline.neighbours.SweepIndex
+        counts, idx = tree.query_csr(np.c_[q_s / rad_s, q_v / rad_v], 1.0)
+        tot = int(counts.sum())
+    else:
+        lists = tree.query_ball_point(np.c_[q_s / rad_s, q_v / rad_v], r=1.0)
+        counts = np.fromiter(map(len, lists), int, count=nq)
+        tot = int(counts.sum())
+        import itertools
+        idx = np.fromiter(itertools.chain.from_iterable(lists), int, count=tot)
     if tot == 0:
         return a, se, n_used, rms
-    import itertools
-    idx = np.fromiter(itertools.chain.from_iterable(lists), int, count=tot)
     qi = np.repeat(np.arange(nq), counts)
     ds = (np.asarray(p_s)[idx] - q_s[qi]) / rad_s
     dv = (np.asarray(p_v)[idx] - q_v[qi]) / rad_v
