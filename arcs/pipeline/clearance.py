@@ -758,7 +758,6 @@ class Analyser:
         role = self.roles[self.sensors[k]]
         rs, rv = _opt(o, "fit_rad_s", role), _opt(o, "fit_rad_v", role)
         sig = _opt(o, "sigma", role)
-        from scipy.spatial import cKDTree
         key = (k, pts_idx.size, int(pts_idx[0]) if pts_idx.size else -1)
         cached = self._trees.get(key)
         if cached is None:     # one tree per structure and sensor, shared by its lanes
