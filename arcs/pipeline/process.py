@@ -462,18 +462,6 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
                 fits=fits, traj=traj, poses=poses, odo=odo, att=att, prof_id=prof_id, quality=quality)
 
 
-def _takes_scans(analyser) -> bool:
-    """Whether the analyser's ``add_chunk`` takes ``scans=`` (every scan's
-    beam-0 time and sensor origin, so that empty scans need no cloud rows)."""
-    import inspect
-
-    try:
-        params = inspect.signature(analyser.add_chunk).parameters
-    except (TypeError, ValueError):
-        return False
-    return "scans" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
-
-
 def _model_keep(chain, spacing):
     """Scans whose chainage bucket differs from the previous scan's: at most one
     scan per ``spacing`` metres, decided on the global index (chunk-invariant)."""
@@ -536,12 +524,10 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     # filters each scan alone: the windows need no overlap, and scans
     # without an echo can be left out before it, from the reader on (most
     # detail scans outside structures).  The clearance analyser still gets
-    # every scan's time and sensor origin (``scans=``) for its coverage; one
-    # that does not take them gets every scan.
+    # every scan's time and sensor origin (``scans=``) for its coverage.
     ctx = None if mixed_mod is None else getattr(mixed_mod, "SCAN_CONTEXT", None)
     ov = 0 if mixed_mod is None else (max(0, opts.overlap_scans) if ctx is None else int(ctx))
-    pass_scans = analyser is not None and _takes_scans(analyser)
-    compact = opts.skip_empty_scans and (analyser is None or pass_scans)
+    compact = opts.skip_empty_scans
     skip_read = compact and (mixed_mod is None or ctx == 0)
     cuts, streams, keep_dense, keep_sparse = {}, {}, {}, {}
     for sc in g["scanners"]:
@@ -583,7 +569,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     continue
                 t = _now()
                 idx = g["index"][sid]
-                if pass_scans:
+                if analyser is not None:
                     t_all = g["t_scan"][sid][a:b]
                     scans[sid] = (t_all, sensor_origins(t_all, poses, sc.lever_arm_m))
                 timer.add("georef", t)
@@ -641,12 +627,9 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     cloud.extra["noise"] = noise
                 clouds[sid] = cloud
                 timer.add("georef", t)
-            if analyser is not None and (clouds or scans):
+            if analyser is not None and scans:
                 t = _now()
-                if pass_scans:
-                    analyser.add_chunk(clouds, scans=scans)
-                else:
-                    analyser.add_chunk(clouds)
+                analyser.add_chunk(clouds, scans=scans)
                 timer.add("clearance", t)
             if not clouds:
                 if task is not None:

@@ -492,14 +492,8 @@ class _Recorder:
         return SimpleNamespace(structures=[], details=None)
 
 
-class _WithScans(_Recorder):
     def add_chunk(self, clouds, scans=None):
         self.calls.append((clouds, scans))
-
-
-class _WithoutScans(_Recorder):
-    def add_chunk(self, clouds):
-        self.calls.append((clouds, None))
 
 
 def test_analyser_gets_every_scans_time_and_origin_and_only_clouds_with_echoes(synth, tmp_path,
@@ -510,21 +504,21 @@ def test_analyser_gets_every_scans_time_and_origin_and_only_clouds_with_echoes(s
 
     opts = dict(points=False, report=False, pdf=False, quiet=True, chunk_seconds=1.9,
                 reader_chunk_scans=60)
-    monkeypatch.setattr(clearance, "Analyser", _WithoutScans)
-    process_session(synth, tmp_path / "all", ProcessOptions(**opts))
-    full = _WithoutScans.calls
-    monkeypatch.setattr(clearance, "Analyser", _WithScans)
+    monkeypatch.setattr(clearance, "Analyser", _Recorder)
+    process_session(synth, tmp_path / "all", ProcessOptions(skip_empty_scans=False, **opts))
+    full = _Recorder.calls
     process_session(synth, tmp_path / "some", ProcessOptions(**opts))
-    some = _WithScans.calls
+    some = _Recorder.calls
     assert len(full) == len(some)
     n_scans = {"lms111": len(read_sick(synth / "lms111.rec")), "lms4000": len(read_sick(synth / "lms4000.rec"))}
     t_all = {k: [] for k in n_scans}
     seen_empty = False
-    for (cf, _), (cs, scans) in zip(full, some, strict=True):
+    for (cf, scans_f), (cs, scans) in zip(full, some, strict=True):
         assert set(scans) <= set(n_scans)
         for sid, cloud in cf.items():
-            # an analyser without scans= gets every scan of the window
+            # without skipping, the clouds hold every scan of the window
             t0, origin = scans[sid]
+            np.testing.assert_array_equal(scans_f[sid][0], t0)
             np.testing.assert_array_equal(cloud.t[:, 0], t0)
             np.testing.assert_array_equal(cloud.origin, origin)
             t_all[sid].append(t0)
