@@ -630,7 +630,7 @@ class Analyser:
         """The overhead points of one structure (its chainage extent), as the
         float64 arrays _measure reads, with their lane."""
         a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
-        ov = {"sh": a["sh"].astype(float), "v": a["v"].astype(float), "h": a["h"].astype(float),
+        ov = {"sh": np.asarray(a["sh"], float), "v": a["v"].astype(float), "h": a["h"].astype(float),
               "hq": a["hq"].astype(float), "sensor": a["sensor"].astype(int)}
         ov["s"] = ov["sh"] + a["ds"]
         ov["lane"], ov["left_v"] = lm.lane_of(ov["sh"], ov["v"])
@@ -762,7 +762,7 @@ class Analyser:
         cached = self._trees.get(key)
         if cached is None:     # one tree per structure and sensor, shared by its lanes
             P_s, P_v, P_h = ov["sh"][pts_idx], ov["v"][pts_idx], ov["h"][pts_idx]
-            cached = self._trees[key] = (P_s, P_v, P_h, SweepIndex(np.c_[P_s / rs, P_v / rv]))
+            cached = self._trees[key] = (P_s, P_v, P_h, SweepIndex((P_s / rs, P_v / rv)))
         P_s, P_v, P_h, tree = cached
         # a candidate with neighbours on the same object (the next beams of
         # its scan within a few beam spacings in 3D: a pole's side, a panel's
@@ -804,7 +804,7 @@ class Analyser:
         ov = {key: arr[a:b] for key, arr in ov.items()}
         ins = ins[a:b]
         self._trees = {}      # trees are keyed by indices into this structure's points
-        lanes_here = np.unique(ov["lane"][ins & (ov["lane"] > 0)])
+        lanes_here = np.flatnonzero(np.bincount(ov["lane"][ins], minlength=1)[1:]) + 1
         # the lanes of the road here: from the lane model over the structure
         rows = (lm.sh >= s0 - 1) & (lm.sh <= s1 + 1)
         nl = lm.n_lanes[rows]

@@ -302,41 +302,62 @@ def _back_start(sc_s, vis, a, die_m):
 
 
 @njit(cache=True)
-def _nearest_row(xs, q):
-    """Index of the nearest of the (time-ordered, mostly increasing)
-    cross-section chainages ``xs`` to every query; of two equally near the
-    lower.  A binary search per query, as np.searchsorted."""
+def _nearest_one(xs, x, guess):
+    """Index of the cross-section chainage in ``xs`` (time order, mostly
+    increasing) nearest to ``x``; of two equally near the lower.  The
+    np.searchsorted position is walked to from ``guess`` (queries along
+    the drive come nearly sorted), or searched when far."""
     n = xs.size
+    if x != x:                             # NaN sorts last
+        i = n
+    else:
+        i = min(max(guess, 0), n)
+        steps = 0
+        while i > 0 and xs[i - 1] >= x and steps < 64:
+            i -= 1
+            steps += 1
+        while i < n and xs[i] < x and steps < 64:
+            i += 1
+            steps += 1
+        if steps >= 64:                    # far: binary search
+            lo_i = 0
+            hi_i = n
+            while lo_i < hi_i:
+                mid = (lo_i + hi_i) >> 1
+                if xs[mid] < x:
+                    lo_i = mid + 1
+                else:
+                    hi_i = mid
+            i = lo_i
+    pos = i
+    i = min(max(i, 1), max(n - 1, 1))
+    lo = min(max(i - 1, 0), n - 1)
+    hi = min(max(i, 0), n - 1)
+    return (hi if abs(xs[hi] - x) < abs(xs[lo] - x) else lo), pos
+
+
+@njit(cache=True)
+def _nearest_row(xs, q):
+    """_nearest_one for every query."""
     out = np.empty(q.size, np.int64)
+    g = 0
     for k in range(q.size):
-        x = q[k]
-        lo_i = 0
-        hi_i = n
-        if x != x:                         # NaN sorts last
-            lo_i = n
-        while lo_i < hi_i:                 # searchsorted(xs, x, side="left")
-            mid = (lo_i + hi_i) >> 1
-            if xs[mid] < x:
-                lo_i = mid + 1
-            else:
-                hi_i = mid
-        i = min(max(lo_i, 1), max(n - 1, 1))
-        lo = min(max(i - 1, 0), n - 1)
-        hi = min(max(i, 0), n - 1)
-        out[k] = hi if abs(xs[hi] - x) < abs(xs[lo] - x) else lo
+        out[k], g = _nearest_one(xs, q[k], g)
     return out
 
 
 @njit(cache=True)
-def _lane_kernel(bounds, rows, v):
-    """LaneModel.lane_of per place: the number of boundaries of its
-    cross-section left of (>=) it, when it lies between the outermost two."""
+def _lane_kernel(xs, bounds, sh, v):
+    """LaneModel.lane_of per place: in the nearest cross-section, the
+    number of boundaries left of (>=) it, when it lies between the
+    outermost two."""
     n = v.size
     L = bounds.shape[1]
     lane = np.zeros(n, np.int64)
     left = np.empty(n)
+    g = 0
     for i in range(n):
-        r = rows[i]
+        r, g = _nearest_one(xs, sh[i], g)
         cnt = 0
         nb = 0
         for k in range(L):
@@ -399,8 +420,9 @@ class LaneModel:
         sh = np.asarray(sh, float)
         v = np.asarray(v, float)
         shape = np.broadcast(sh, v).shape
-        r = self.row(np.broadcast_to(sh, shape).reshape(-1))
-        lane, left = _lane_kernel(np.ascontiguousarray(self.bounds, float), r,
+        lane, left = _lane_kernel(np.ascontiguousarray(self.sh, float),
+                                  np.ascontiguousarray(self.bounds, float),
+                                  np.ascontiguousarray(np.broadcast_to(sh, shape), float).reshape(-1),
                                   np.ascontiguousarray(np.broadcast_to(v, shape), float).reshape(-1))
         return lane.reshape(shape), left.reshape(shape)
 

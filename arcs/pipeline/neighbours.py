@@ -1,10 +1,10 @@
 """Fixed-radius neighbours of points that lie along the drive.
 
-A structure's overhead points come in time order, so they are already
-nearly sorted by chainage: sorting them by it costs almost nothing, and the
-points within a radius of a query lie in one run of that order.  That
-replaces a k-d tree over millions of points (seconds to build) for the
-few hundred fixed-radius queries per lane that the clearance fit makes.
+A structure's overhead points lie along a narrow band of the drive: bucketed
+by chainage (a counting sort, O(n)), the points within a radius of a query
+lie in a few consecutive buckets.  That replaces a k-d tree over millions of
+points (seconds to build) for the few hundred fixed-radius queries per lane
+that the clearance fit makes.
 """
 
 from __future__ import annotations
@@ -16,11 +16,54 @@ __all__ = ["SweepIndex"]
 
 
 @njit(cache=True)
-def _ball(xs, ys, order, qx, qy, r, fill, counts, out):
+def _bucket_sort(x, y, width):
+    """Points ordered by bucket floor(x / width) (counting sort, stable:
+    O(n) however the points come): (bucket start offsets, order, xs, ys,
+    first bucket, width used)."""
+    n = x.size
+    lo = np.inf
+    hi = -np.inf
+    for i in range(n):
+        if x[i] < lo:
+            lo = x[i]
+        if x[i] > hi:
+            hi = x[i]
+    if n == 0 or not (hi >= lo):
+        lo = 0.0
+        hi = 0.0
+    # no more buckets than a few per point (a wide spread of x)
+    width = max(width, (hi - lo) / (4.0 * n + 1024.0))
+    b0 = np.floor(lo / width)
+    nb = int(np.floor(hi / width) - b0) + 1
+    key = np.empty(n, np.int64)
+    starts = np.zeros(nb + 1, np.int64)
+    for i in range(n):
+        k = int(np.floor(x[i] / width) - b0) if x[i] == x[i] else nb - 1
+        k = min(max(k, 0), nb - 1)
+        key[i] = k
+        starts[k + 1] += 1
+    for k in range(nb):
+        starts[k + 1] += starts[k]
+    fill = starts[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        k = key[i]
+        order[fill[k]] = i
+        fill[k] += 1
+    xs = np.empty(n)
+    ys = np.empty(n)
+    for j in range(n):
+        xs[j] = x[order[j]]
+        ys[j] = y[order[j]]
+    return starts, order, xs, ys, b0, width
+
+
+@njit(cache=True)
+def _ball(starts, b0, width, xs, ys, order, qx, qy, r, fill, counts, out):
     """Points within distance r of each query (2-D, Euclidean): with
     ``fill`` False count them into ``counts``; with True write their
     indices into ``out`` (CSR by ``counts``), ascending per query."""
-    n = xs.size
+    nb = starts.size - 1
     r2 = r * r
     pos = 0
     for q in range(qx.size):
@@ -30,18 +73,19 @@ def _ball(xs, ys, order, qx, qy, r, fill, counts, out):
             if not fill:
                 counts[q] = 0
             continue
-        lo = np.searchsorted(xs, x - r, side="left")
-        hi = np.searchsorted(xs, x + r, side="right")
+        k0 = int(max(np.floor((x - r) / width) - b0, 0.0))
+        k1 = int(min(np.floor((x + r) / width) - b0, nb - 1.0))
         c = 0
         start = pos
-        for k in range(lo, min(hi, n)):
-            dx = xs[k] - x
-            dy = ys[k] - y
-            if dx * dx + dy * dy <= r2:
-                if fill:
-                    out[pos] = order[k]
-                    pos += 1
-                c += 1
+        if k1 >= k0:
+            for j in range(starts[k0], starts[k1 + 1]):
+                dx = xs[j] - x
+                dy = ys[j] - y
+                if dx * dx + dy * dy <= r2:
+                    if fill:
+                        out[pos] = order[j]
+                        pos += 1
+                    c += 1
         if fill:
             out[start:pos] = np.sort(out[start:pos])
         else:
@@ -49,25 +93,29 @@ def _ball(xs, ys, order, qx, qy, r, fill, counts, out):
 
 
 class SweepIndex:
-    """Fixed-radius neighbour queries over 2-D points sorted along x.
+    """Fixed-radius neighbour queries over 2-D points bucketed along x.
 
     The subset of :class:`scipy.spatial.cKDTree` the clearance fits use
     (``query_ball_point`` with one radius), plus :meth:`query_csr`.  Built
-    in O(n) on nearly sorted x (a stable sort); a query costs the points
-    within ``r`` of it along x.
+    in O(n) (a counting sort into buckets ``width`` wide along x); a query
+    costs the points in the buckets within ``r`` of it along x.
 
     Parameters
     ----------
-    points : (n, 2) float64
+    points : (n, 2) float64, or a pair (x, y) of (n,) arrays
         Already scaled as the queries will be (e.g. ``(sh / rs, v / rv)``).
+    width : float
+        Bucket width along x (the usual query radius).
     """
 
-    def __init__(self, points):
-        p = np.asarray(points, float)
-        self.n = p.shape[0]
-        self.order = np.argsort(p[:, 0], kind="stable").astype(np.int64)
-        self.xs = np.ascontiguousarray(p[self.order, 0])
-        self.ys = np.ascontiguousarray(p[self.order, 1])
+    def __init__(self, points, width: float = 1.0):
+        if isinstance(points, tuple):
+            x, y = (np.ascontiguousarray(a, float) for a in points)
+        else:
+            p = np.asarray(points, float)
+            x, y = np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1])
+        self.n = x.size
+        self.starts, self.order, self.xs, self.ys, self.b0, self.width = _bucket_sort(x, y, float(width))
 
     def query_csr(self, x, r: float):
         """(counts (Q,), indices): the neighbours of every query, query after
@@ -77,9 +125,10 @@ class SweepIndex:
         qy = np.ascontiguousarray(x[:, 1])
         counts = np.zeros(qx.size, np.int64)
         empty = np.zeros(0, np.int64)
-        _ball(self.xs, self.ys, self.order, qx, qy, float(r), False, counts, empty)
+        args = (self.starts, self.b0, self.width, self.xs, self.ys, self.order, qx, qy, float(r))
+        _ball(*args, False, counts, empty)
         out = np.empty(int(counts.sum()), np.int64)
-        _ball(self.xs, self.ys, self.order, qx, qy, float(r), True, counts, out)
+        _ball(*args, True, counts, out)
         return counts, out
 
     def query_ball_point(self, x, r: float, return_length: bool = False):

@@ -32,3 +32,24 @@ def test_same_neighbours_as_kdtree():
     assert counts[-1] == 0                                  # a NaN query has none
     c, idx = sw.query_csr(q[:-1], 1.3)
     assert idx.size == c.sum() == total
+
+
+def test_bucket_widths_and_radii():
+    """Any bucket width and query radius: the k-d tree's neighbours."""
+    rng = np.random.default_rng(9)
+    pts = np.c_[rng.uniform(-30, 30, 5000), rng.uniform(-5, 5, 5000)]
+    q = rng.uniform(-32, 32, (200, 2))
+    tree = cKDTree(pts)
+    for width in (0.1, 1.0, 7.0):
+        sw = SweepIndex((pts[:, 0], pts[:, 1]), width=width)
+        for r in (0.05, 1.0, 2.5):
+            ref = tree.query_ball_point(q, r=r)
+            got = sw.query_ball_point(q, r=r)
+            assert all(list(a) == sorted(b) for a, b in zip(got, ref, strict=True))
+    assert SweepIndex(np.zeros((0, 2))).query_ball_point(q, 1.0, return_length=True).sum() == 0
+    # a spread far wider than the buckets: still right, without a bucket per width
+    far = np.c_[np.r_[0.0, 1e9, rng.uniform(0, 10, 100)], np.zeros(102)]
+    sw = SweepIndex(far, width=1.0)
+    assert sw.starts.size < 2000
+    ref = cKDTree(far).query_ball_point(far[:5], r=1.0)
+    assert all(list(a) == sorted(b) for a, b in zip(sw.query_ball_point(far[:5], 1.0), ref, strict=True))
