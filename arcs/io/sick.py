@@ -1149,18 +1149,40 @@ def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096, *,
                              skip_empty=skip_empty, crc_memo=crc_memo)
 
 
-def read_sick_index(path: str | os.PathLike) -> ScanIndex:
+def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int = 4096) -> ScanIndex:
     """Per-scan times, counters and frequency of a ``.rec`` file, without beams.
 
     Frames and checks the whole stream like :func:`read_sick` (so ``scan``
     indices agree) but never materialises the beam arrays; memory is
     bounded by streaming the file in chunks.
+
+    Parameters
+    ----------
+    path
+        The ``.rec`` file.
+    on_chunk
+        Optional callable: the stream is then decoded with its beams, as
+        :func:`iter_sick` with ``chunk_scans`` gives it, and each chunk is
+        handed to ``on_chunk`` before it is dropped: a consumer that needs
+        the beams of every scan once anyway (the profile scanner's pitch
+        against the road) saves a second pass over the file.
     """
     memo: list = []
-    # 8 MB blocks: under glibc's largest mmap threshold (32 MB), so each
-    # block's buffer reuses freed heap instead of faulting in fresh pages
-    # (64 MB blocks spent a third of the pass in page faults)
-    parts = list(_iter_decoded(path, 8 << 20, index_only=True, memo_out=memo))
+    if on_chunk is None:
+        # 8 MB blocks: under glibc's largest mmap threshold (32 MB), so each
+        # block's buffer reuses freed heap instead of faulting in fresh pages
+        # (64 MB blocks spent a third of the pass in page faults)
+        parts = list(_iter_decoded(path, 8 << 20, index_only=True, memo_out=memo))
+    else:
+        chunk_scans = max(1, int(chunk_scans))
+        parts = []
+        for part in _iter_decoded(path, chunk_scans * 2048, index_only=False, chunk_scans=chunk_scans,
+                                  memo_out=memo):
+            on_chunk(part)
+            parts.append(part)
+            parts[-1] = ScanIndex(part.sensor, part.scan, part.host_time_ns, part.device_time_us,
+                                  part.transmit_time_us, part.telegram_counter, part.scan_counter,
+                                  part.scan_freq_hz, part.n_beams, part.stats)
     st = SickStats()
     for p in parts:
         st.add(p.stats)

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from arcs.errors import ArcsError, SessionError
@@ -201,24 +202,38 @@ def _scan_chunks(path, chunk_scans: int, sensor_id: str | None = None, skip_empt
     return iter_sick(path, chunk_scans, skip_empty=skip_empty, crc_memo=crc_memo)
 
 
-def _relative_pitch(path, sc, scan_index, t_scan, chunk_scans: int, crc_memo=None):
-    """(t, theta, x_line): the body's pitch against the road seen by scanner ``sc``
-    in every scan (:func:`arcs.pipeline.trajectory.scan_relative_pitch`),
-    read chunk by chunk (three numbers per scan are kept)."""
+def _pitch_chunk(part, sc):
+    """(scan, theta, x_line) of one chunk of scanner ``sc``: the body's pitch
+    against the road it sees in every scan
+    (:func:`arcs.pipeline.trajectory.scan_relative_pitch`)."""
+    ang = beam_angles(part.start_angle_deg, part.step_deg, part.ranges_mm.shape[1])
+    theta, x_line = scan_relative_pitch(part.ranges_mm, ang, sc.rotation, sc.lever_arm_m)
+    return part.scan, theta, x_line
+
+
+def _pitch_series(parts, scan_index, t_scan):
+    """(t, theta, x_line) of the scans of ``parts`` (from :func:`_pitch_chunk`)
+    found in the index, at their host times."""
     ts, th, xs = [], [], []
-    for part in _scan_chunks(path, chunk_scans, sc.id, crc_memo=crc_memo):
-        if not len(part):
+    for scan, theta, x_line in parts:
+        if not scan.size:
             continue
-        pos = np.searchsorted(scan_index, part.scan)
-        good = (pos < scan_index.size) & (scan_index[np.minimum(pos, scan_index.size - 1)] == part.scan)
-        ang = beam_angles(part.start_angle_deg, part.step_deg, part.ranges_mm.shape[1])
-        theta, x_line = scan_relative_pitch(part.ranges_mm, ang, sc.rotation, sc.lever_arm_m)
+        pos = np.searchsorted(scan_index, scan)
+        good = (pos < scan_index.size) & (scan_index[np.minimum(pos, scan_index.size - 1)] == scan)
         ts.append(t_scan[pos[good]])
         th.append(theta[good])
         xs.append(x_line[good])
     if not ts:
         return np.zeros(0), np.zeros(0), np.zeros(0)
     return np.concatenate(ts), np.concatenate(th), np.concatenate(xs)
+
+
+def _relative_pitch(path, sc, scan_index, t_scan, chunk_scans: int, crc_memo=None):
+    """:func:`_pitch_series` of scanner ``sc``, read chunk by chunk (three
+    numbers per scan are kept)."""
+    parts = [_pitch_chunk(p, sc) for p in _scan_chunks(path, chunk_scans, sc.id, crc_memo=crc_memo)
+             if len(p)]
+    return _pitch_series(parts, scan_index, t_scan)
 
 
 class _ScanStream:
@@ -337,16 +352,17 @@ def _latency_s(session, sensor) -> float:
     return float(v) * 1e-3
 
 
-def _scan_index(path: Path, sensor_id: str):
+def _scan_index(path: Path, sensor_id: str, on_chunk=None, chunk_scans: int = 4096):
     """Per-scan times and counters of a scanner file: a ``.rec`` stream or a
-    ``.mat`` recording (docs/MATLAB.md)."""
+    ``.mat`` recording (docs/MATLAB.md).  ``on_chunk`` (``.rec`` only) gets
+    every decoded chunk with its beams (see ``read_sick_index``)."""
     if Path(path).suffix.lower() == ".mat":
         from arcs.report.matlab import mat_scan_index, read_mat_scanset
 
         return mat_scan_index(read_mat_scanset(path, sensor_id))
     from arcs.io.sick import read_sick_index
 
-    return read_sick_index(path)
+    return read_sick_index(path, on_chunk=on_chunk, chunk_scans=chunk_scans)
 
 
 def _global_pass(session, opts: ProcessOptions, timer: _Timer):
@@ -366,8 +382,19 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     quality: dict = {"streams": {}, "clock": {}}
     t = _now()
     index, t_scan, fits = {}, {}, {}
+    # the profile scanner's beams are needed once in this pass (its pitch
+    # against the road): taken from the index's own reading of the file
+    prof = session.by_role("profile")
+    pitch_parts: list = []
+    pitch_read = prof is not None and Path(session.path(prof)).suffix.lower() == ".rec"
+
+    def pitch_hook(part):
+        if len(part):
+            pitch_parts.append(_pitch_chunk(part, prof))
+
     for sc in scanners:
-        idx = _scan_index(session.path(sc), sc.id)
+        hook = pitch_hook if pitch_read and sc.id == prof.id else None
+        idx = _scan_index(session.path(sc), sc.id, on_chunk=hook, chunk_scans=opts.reader_chunk_scans)
         if len(idx) < 2:
             log.warning("%s: %d scans decoded; scanner left out", session.path(sc), len(idx))
             quality["streams"][sc.id] = stream_health(sc.kind, np.zeros(0), idx.stats)
@@ -434,14 +461,16 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     timer.add("odometry", t)
 
     t = _now()
-    prof = session.by_role("profile")
     prof_id = prof.id if prof is not None and prof.id in index else next(iter(index))
     t0 = float(t_scan[prof_id][0])
     # the body's pitch against the road, from the road the profile scanner
     # sees beside the wheels: the squat without the IMU's double integration
     prof_cfg = next(s for s in scanners if s.id == prof_id)
-    rel = _relative_pitch(session.path(prof_cfg), prof_cfg, index[prof_id].scan, t_scan[prof_id],
-                          opts.reader_chunk_scans, getattr(index[prof_id], "crc_memo", None))
+    if pitch_read and prof_id == prof.id:
+        rel = _pitch_series(pitch_parts, index[prof_id].scan, t_scan[prof_id])
+    else:
+        rel = _relative_pitch(session.path(prof_cfg), prof_cfg, index[prof_id].scan, t_scan[prof_id],
+                              opts.reader_chunk_scans, getattr(index[prof_id], "crc_memo", None))
     gamma, squat = path_elevation(att, odo, imu.acc, imu_cfg.rotation, imu_cfg.lever_arm_m, rel_pitch=rel)
     quality["odometer"]["suspension_squat"] = squat
     try:
@@ -640,19 +669,17 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                 noise = c.extra.get("noise")
                 if noise is not None:
                     c.cls[noise] = CLS_NOISE     # whatever a stage did to invalid beams
-                    ok = c.valid | noise
-                else:
-                    ok = c.valid
-                if pq_writer is not None and ok.any():
-                    n_points += int(ok.sum())
-                    pq_writer.write_table(_points_table(c, ok, pq_schema))
+                if pq_writer is not None:
+                    ok = c.valid if noise is None else c.valid | noise
+                    if ok.any():
+                        n_points += int(ok.sum())
+                        pq_writer.write_table(_points_table(c, ok, pq_schema))
                 if ply is not None:
                     pos = np.searchsorted(g["index"][sid].scan, c.scan)
-                    dense = keep_dense[sid][pos] & np.any((c.cls == CLS_OVERHEAD) & c.usable, axis=1)
-                    mk = (keep_sparse[sid][pos] | dense)[:, None] & c.usable
-                    if mk.any():
-                        ply.write(c.xyz[mk], c.remission[mk], c.cls[mk])
-                        n_model += int(mk.sum())
+                    xyz, rem, cls = _model_points(c, keep_sparse[sid][pos], keep_dense[sid][pos])
+                    if cls.size:
+                        ply.write(xyz, rem, cls)
+                        n_model += int(cls.size)
             timer.add("write", t)
             if task is not None:
                 progress.advance(task)
@@ -705,6 +732,57 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     log.info("processed %s: %.1f m, %d structures in %.1f s", session.id, distance, len(structures),
              timer.t["total"])
     return ProcessResult(out, results, quality, timer.t, n_points, n_model)
+
+
+def _model_points(c, sparse, dense):
+    """The beams of cloud ``c`` that go to model.ply: usable beams of the scans
+    kept at the sparse spacing, or at the dense one where the scan sees a
+    structure (class overhead); xyz, remission, class in (scan, beam) order."""
+    S, B = c.valid.shape
+    xyz = np.ascontiguousarray(c.xyz, dtype=np.float64).reshape(S, B, 3)
+    keep = np.empty(S, np.bool_)
+    n = _model_rows(c.valid, c.mixed, c.cls, np.asarray(sparse, bool), np.asarray(dense, bool),
+                    CLS_OVERHEAD, keep)
+    out_xyz = np.empty((n, 3))
+    out_rem = np.empty(n, np.float32)
+    out_cls = np.empty(n, np.uint8)
+    _model_gather(xyz, np.asarray(c.remission, np.float32), c.cls, c.valid, c.mixed, keep,
+                  out_xyz, out_rem, out_cls)
+    return out_xyz, out_rem, out_cls
+
+
+@numba.njit(cache=True, nogil=True)
+def _model_rows(valid, mixed, cls, sparse, dense, overhead, keep):      # pragma: no cover - compiled
+    n = 0
+    for i in range(valid.shape[0]):
+        k = sparse[i]
+        if not k and dense[i]:
+            for j in range(valid.shape[1]):
+                if valid[i, j] and not mixed[i, j] and cls[i, j] == overhead:
+                    k = True
+                    break
+        keep[i] = k
+        if k:
+            for j in range(valid.shape[1]):
+                if valid[i, j] and not mixed[i, j]:
+                    n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _model_gather(xyz, rem, cls, valid, mixed, keep, out_xyz, out_rem, out_cls):  # pragma: no cover
+    n = 0
+    for i in range(valid.shape[0]):
+        if not keep[i]:
+            continue
+        for j in range(valid.shape[1]):
+            if valid[i, j] and not mixed[i, j]:
+                out_xyz[n, 0] = xyz[i, j, 0]
+                out_xyz[n, 1] = xyz[i, j, 1]
+                out_xyz[n, 2] = xyz[i, j, 2]
+                out_rem[n] = rem[i, j]
+                out_cls[n] = cls[i, j]
+                n += 1
 
 
 def _points_table(c, ok, schema):
