@@ -489,15 +489,47 @@ def _walk_nb(buf, starts, lengths):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _rows_nonzero(rows, lo, hi, out):  # pragma: no cover - compiled
-    """out[i]: some byte of rows[i, lo:hi] is not 0 (a channel with a value)."""
-    for i in range(rows.shape[0]):
+def _rows_nonzero(flat, words, pad, itemsize, lo, hi, out):  # pragma: no cover - compiled
+    """out[i]: some byte of telegram i's bytes lo:hi is not 0 (a channel
+    with a value).  ``flat``: the telegrams back to back (``itemsize`` bytes
+    each); ``words``: the same memory as 8-byte words from byte ``pad`` on,
+    so that the long runs of zeros are read a word at a time."""
+    for i in range(out.shape[0]):
+        p = i * itemsize + lo
+        e = i * itemsize + hi
         hit = False
-        for j in range(lo, hi):
-            if rows[i, j] != 0:
+        while p < e and (p - pad) % 8 != 0:
+            if flat[p] != 0:
                 hit = True
                 break
+            p += 1
+        if not hit:
+            w = (p - pad) // 8
+            while p + 8 <= e:
+                if words[w] != 0:
+                    hit = True
+                    break
+                w += 1
+                p += 8
+        if not hit:
+            while p < e:
+                if flat[p] != 0:
+                    hit = True
+                    break
+                p += 1
         out[i] = hit
+
+
+def _channel_nonzero(a: np.ndarray, field: str, nbytes: int) -> np.ndarray:
+    """Per telegram of the structured array ``a``: whether the ``nbytes``
+    bytes of its field ``field`` are not all 0."""
+    flat = np.ascontiguousarray(a).view(np.uint8).reshape(-1)
+    pad = (-flat.ctypes.data) % 8
+    words = flat[pad:pad + max(0, (flat.size - pad) // 8) * 8].view(np.uint64)
+    off = a.dtype.fields[field][1]
+    out = np.empty(a.shape[0], bool)
+    _rows_nonzero(flat, words, pad, a.dtype.itemsize, off, off + nbytes, out)
+    return out
 
 
 def _name(code: int) -> str:
@@ -838,11 +870,7 @@ class _Decoder:
                     continue
                 name, count, bits = lay.channels[k]
                 p = f"c16_{k}_" if bits == 16 else f"c8_{k - len(lay.ch16)}_"
-                rows = a.view(np.uint8).reshape(a.shape[0], a.dtype.itemsize)
-                off = a.dtype.fields[p + "values"][1]
-                hit = np.empty(a.shape[0], bool)
-                _rows_nonzero(rows, off, off + count * (bits // 8), hit)
-                keep[sel] = hit
+                keep[sel] = _channel_nonzero(a, p + "values", count * (bits // 8))
             if not keep.all():
                 if single:
                     groups = [(sel, lay, a[keep]) for sel, lay, a in groups]

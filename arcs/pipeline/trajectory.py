@@ -91,6 +91,24 @@ def _q_mul(p, q):      # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _q_from_euler_zyx(angles):      # pragma: no cover - compiled
+    """Rotation.from_euler("ZYX", angles).as_quat(): intrinsic z, y', x''
+    (angles (n, 3) rad in that order), elementary quaternions composed
+    left to right, not normalised (as scipy does)."""
+    n = angles.shape[0]
+    out = np.empty((n, 4))
+    r = np.empty(4)
+    for i in range(n):
+        a = angles[i, 0]
+        b = angles[i, 1]
+        c = angles[i, 2]
+        _q_compose(0.0, 0.0, math.sin(a / 2), math.cos(a / 2),
+                   0.0, math.sin(b / 2), 0.0, math.cos(b / 2), r)
+        _q_compose(r[0], r[1], r[2], r[3], math.sin(c / 2), 0.0, 0.0, math.cos(c / 2), out[i])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _q_matrix(q, m):      # pragma: no cover - compiled
     """Rotation.as_matrix() into m (n, 3, 3)."""
     for i in range(q.shape[0]):
@@ -272,7 +290,7 @@ def vehicle_attitude(t, R_vehicle_from_imu, euler_deg=None, quat_wxyz=None,
         ok = np.all(np.isfinite(e), axis=1)
         if ok.any():
             # intrinsic Z-Y'-X'' = Rz(yaw) Ry(pitch) Rx(roll)
-            q[ok] = Rotation.from_euler("ZYX", e[ok][:, ::-1]).as_quat()
+            q[ok] = _q_from_euler_zyx(np.ascontiguousarray(e[ok][:, ::-1]))
     if quat_wxyz is not None:
         qq = np.asarray(quat_wxyz, dtype=np.float64)
         ok = np.all(np.isfinite(qq), axis=1) & (np.linalg.norm(qq, axis=1) > 0.5)

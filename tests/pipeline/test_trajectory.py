@@ -184,6 +184,11 @@ def test_compiled_quaternions_are_scipys_to_the_bit():
     got = _Slerp(t, q).quat(tq)
     np.testing.assert_array_equal(got, ref(tq).as_quat())
     np.testing.assert_array_equal(_matrix(got), ref(tq).as_matrix())
+    from arcs.pipeline.trajectory import _q_from_euler_zyx
+
+    e = np.column_stack([rng.uniform(-np.pi, np.pi, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-np.pi, np.pi, n)])
+    e[:3] = [[0.0, 0.0, 0.0], [np.pi, -np.pi / 2, 0.0], [-0.0, 1e-9, -np.pi]]
+    np.testing.assert_array_equal(_q_from_euler_zyx(e), Rotation.from_euler("ZYX", e).as_quat())
     mount = rot_rpy(np.radians([1.5, -2.0, 179.0]))
     np.testing.assert_array_equal(quat_times_matrix(q, mount),
                                   (Rotation.from_quat(q) * Rotation.from_matrix(mount)).as_quat())
