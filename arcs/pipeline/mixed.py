@@ -272,90 +272,112 @@ def config_for(role: str | None, overrides: dict | None = None) -> MixedConfig:
 # --------------------------------------------------------------------------
 # EKF segmentation (compiled)
 
-@njit(cache=True, nogil=True)
-def _segment_row(r, valid, s, c, sigma2, q2, gate, min_seg, seg, isolated, zeta, counts):
-    """EKF over the beams of scan ``s`` (``c = cos(delta)``); see :func:`ekf_segment`."""
-    n_beams = r.shape[1]
-    pid = -1
-    n = 0
-    x1 = 0.0
-    x2 = 0.0
-    p11 = 0.0
-    p12 = 0.0
-    p22 = 0.0
-    for b in range(n_beams):
-        if not valid[s, b]:
-            seg[s, b] = -1
-            zeta[s, b] = np.nan
-            n = 0
-            continue
-        z = r[s, b]
-        if n == 0:                      # first range of a process
-            pid += 1
-            seg[s, b] = pid
-            zeta[s, b] = np.nan
-            x1 = z
-            n = 1
-            continue
-        if n == 1:                      # second range: x = (z2, z1), P = sigma^2 I
-            x2 = x1
-            x1 = z
-            p11 = sigma2
-            p12 = 0.0
-            p22 = sigma2
-            seg[s, b] = pid
-            zeta[s, b] = np.nan
-            n = 2
-            continue
-        d = 2.0 * x2 * c - x1           # Eq. 2 denominator
-        if d <= 0.0:                    # no forward intersection: break
-            zt = np.inf
-            y = 0.0
-            sv = 1.0
-            xp1 = 0.0
-            xp2 = 0.0
-            pp11 = 0.0
-            pp12 = 0.0
-            pp22 = 0.0
-        else:
-            inv = 1.0 / d
-            xp1 = x1 * x2 * inv          # Eq. 7: x(k+1|k) = F(x(k|k))
-            xp2 = x1
-            a11 = 2.0 * x2 * x2 * c * inv * inv   # Eq. 5, Jacobian A
-            a12 = -x1 * x1 * inv * inv
-            # P(k+1|k) = A P A^T + Q with A = [[a11, a12], [1, 0]]
-            m11 = a11 * p11 + a12 * p12
-            m12 = a11 * p12 + a12 * p22
-            pp11 = m11 * a11 + m12 * a12 + q2
-            pp12 = m11
-            pp22 = p11 + q2
-            y = z - xp1                  # innovation
-            sv = pp11 + sigma2           # S = B P B^T + sigma^2
-            zt = y * y / sv              # Eq. 8
-        zeta[s, b] = zt
-        if zt > gate:                    # new process starts at this beam
-            pid += 1
-            seg[s, b] = pid
-            x1 = z
-            n = 1
-            continue
-        k1 = pp11 / sv                   # Eq. 9
-        k2 = pp12 / sv
-        x1 = xp1 + k1 * y                # Eq. 10
-        x2 = xp2 + k2 * y
-        p11 = pp11 - k1 * pp11
-        p12 = pp12 - k1 * pp12
-        p22 = pp22 - k2 * pp12
-        seg[s, b] = pid
-        n += 1
-    # process lengths -> isolated
-    for i in range(pid + 1):
+@njit(cache=True, nogil=True, inline="always")
+def _ekf_step(ok, z, c, sigma2, q2, gate, x1, x2, p11, p12, p22, n, pid):
+    """One beam of the EKF over a scan (see :func:`ekf_segment`): the filter
+    state after range ``z`` (``ok``: the beam is filtered), the beam's
+    process index and its zeta."""
+    if not ok:
+        return x1, x2, p11, p12, p22, 0, pid, -1, np.nan
+    if n == 0:                          # first range of a process
+        return z, x2, p11, p12, p22, 1, pid + 1, pid + 1, np.nan
+    if n == 1:                          # second range: x = (z2, z1), P = sigma^2 I
+        return z, x1, sigma2, 0.0, sigma2, 2, pid, pid, np.nan
+    d = 2.0 * x2 * c - x1               # Eq. 2 denominator
+    if d <= 0.0:                        # no forward intersection: break
+        zt = np.inf
+        y = 0.0
+        sv = 1.0
+        xp1 = 0.0
+        xp2 = 0.0
+        pp11 = 0.0
+        pp12 = 0.0
+        pp22 = 0.0
+    else:
+        inv = 1.0 / d
+        xp1 = x1 * x2 * inv              # Eq. 7: x(k+1|k) = F(x(k|k))
+        xp2 = x1
+        a11 = 2.0 * x2 * x2 * c * inv * inv   # Eq. 5, Jacobian A
+        a12 = -x1 * x1 * inv * inv
+        # P(k+1|k) = A P A^T + Q with A = [[a11, a12], [1, 0]]
+        m11 = a11 * p11 + a12 * p12
+        m12 = a11 * p12 + a12 * p22
+        pp11 = m11 * a11 + m12 * a12 + q2
+        pp12 = m11
+        pp22 = p11 + q2
+        y = z - xp1                      # innovation
+        sv = pp11 + sigma2               # S = B P B^T + sigma^2
+        zt = y * y / sv                  # Eq. 8
+    if zt > gate:                        # new process starts at this beam
+        return z, x2, p11, p12, p22, 1, pid + 1, pid + 1, zt
+    k1 = pp11 / sv                       # Eq. 9
+    k2 = pp12 / sv
+    # Eq. 10
+    return (xp1 + k1 * y, xp2 + k2 * y, pp11 - k1 * pp11, pp12 - k1 * pp12, pp22 - k2 * pp12,
+            n + 1, pid, pid, zt)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _isolate_row(seg, s, n_pid, min_seg, isolated, counts):
+    """Process lengths of scan ``s`` -> its isolated beams."""
+    n_beams = seg.shape[1]
+    for i in range(n_pid):
         counts[i] = 0
     for b in range(n_beams):
         if seg[s, b] >= 0:
             counts[seg[s, b]] += 1
     for b in range(n_beams):
         isolated[s, b] = seg[s, b] >= 0 and counts[seg[s, b]] < min_seg
+
+
+@njit(cache=True, nogil=True)
+def _segment_row(r, valid, s, c, sigma2, q2, gate, min_seg, seg, isolated, zeta, counts):
+    """EKF over the beams of scan ``s`` (``c = cos(delta)``); see :func:`ekf_segment`."""
+    pid = -1
+    n = 0
+    x1 = x2 = p11 = p12 = p22 = 0.0
+    for b in range(r.shape[1]):
+        x1, x2, p11, p12, p22, n, pid, sg, zt = _ekf_step(valid[s, b], r[s, b], c, sigma2, q2, gate,
+                                                          x1, x2, p11, p12, p22, n, pid)
+        seg[s, b] = sg
+        zeta[s, b] = zt
+    _isolate_row(seg, s, pid + 1, min_seg, isolated, counts)
+
+
+@njit(cache=True, nogil=True)
+def _segment_rows4(r, valid, rows, cosd, sigma2, q2, gate, min_seg, seg, isolated, zeta, counts):
+    """:func:`_segment_row` for the four scans ``rows`` at once, beam by beam:
+    each filter step waits on its divisions, four independent filters
+    overlap them (the same arithmetic per scan)."""
+    sa, sb, sc, sd = rows[0], rows[1], rows[2], rows[3]
+    ca, cb, cc, cd = cosd[sa], cosd[sb], cosd[sc], cosd[sd]
+    pa = pb = pc = pd = -1
+    na = nb = nc = nd = 0
+    x1a = x2a = p11a = p12a = p22a = 0.0
+    x1b = x2b = p11b = p12b = p22b = 0.0
+    x1c = x2c = p11c = p12c = p22c = 0.0
+    x1d = x2d = p11d = p12d = p22d = 0.0
+    for b in range(r.shape[1]):
+        x1a, x2a, p11a, p12a, p22a, na, pa, ga, za = _ekf_step(
+            valid[sa, b], r[sa, b], ca, sigma2, q2, gate, x1a, x2a, p11a, p12a, p22a, na, pa)
+        x1b, x2b, p11b, p12b, p22b, nb, pb, gb, zb = _ekf_step(
+            valid[sb, b], r[sb, b], cb, sigma2, q2, gate, x1b, x2b, p11b, p12b, p22b, nb, pb)
+        x1c, x2c, p11c, p12c, p22c, nc, pc, gc, zc = _ekf_step(
+            valid[sc, b], r[sc, b], cc, sigma2, q2, gate, x1c, x2c, p11c, p12c, p22c, nc, pc)
+        x1d, x2d, p11d, p12d, p22d, nd, pd, gd, zd = _ekf_step(
+            valid[sd, b], r[sd, b], cd, sigma2, q2, gate, x1d, x2d, p11d, p12d, p22d, nd, pd)
+        seg[sa, b] = ga
+        zeta[sa, b] = za
+        seg[sb, b] = gb
+        zeta[sb, b] = zb
+        seg[sc, b] = gc
+        zeta[sc, b] = zc
+        seg[sd, b] = gd
+        zeta[sd, b] = zd
+    _isolate_row(seg, sa, pa + 1, min_seg, isolated, counts)
+    _isolate_row(seg, sb, pb + 1, min_seg, isolated, counts)
+    _isolate_row(seg, sc, pc + 1, min_seg, isolated, counts)
+    _isolate_row(seg, sd, pd + 1, min_seg, isolated, counts)
 
 
 @njit(cache=True, nogil=True)
@@ -662,7 +684,7 @@ def _detect_kernel(r, valid, rem, has_rem, cosd, step, sigma2, q2, gate, min_seg
                    thr, window_min, fp_exit, fp_div, fp_factor, tan_veil, n_ref, n_fit,
                    n_fit_min, front_margin, one_sided, plateau_rel, surf_k, sigma, seg, isolated,
                    zeta, short, cand, mixed):
-    """Segmentation and classification, one scan at a time (stays in cache)."""
+    """Segmentation (four scans at a time) and classification (one at a time)."""
     n_beams = r.shape[1]
     counts = np.zeros(n_beams + 1, np.int64)
     left = np.empty(n_beams, np.int64)
@@ -671,29 +693,45 @@ def _detect_kernel(r, valid, rem, has_rem, cosd, step, sigma2, q2, gate, min_seg
     rfirst = np.zeros(n_beams + 1, np.float64)
     rlast = np.zeros(n_beams + 1, np.float64)
     plateau = np.zeros(n_beams, np.bool_)
-    for s in range(r.shape[0]):
-        some = False
-        for b in range(n_beams):
-            if valid[s, b]:
-                some = True
-                break
-        if not some:
-            # no beam to filter (most detail scans outside structures): what
-            # the two row passes give such a scan, without running them
+    batch = np.empty(4, np.int64)
+    nbat = 0
+    S = r.shape[0]
+    for s in range(S + 1):
+        if s < S:
+            some = False
             for b in range(n_beams):
-                seg[s, b] = -1
-                zeta[s, b] = np.nan
-                isolated[s, b] = False
-                short[s, b] = False
-                cand[s, b] = False
-                mixed[s, b] = False
-            continue
-        _segment_row(r, valid, s, cosd[s], sigma2, q2, gate, min_seg, seg, isolated, zeta,
-                     counts)
-        _classify_row(r, rem, has_rem, seg, s, step[s], dmin, dmax, thr, min_seg, window_min,
-                      fp_exit, fp_div, fp_factor, tan_veil, n_ref, n_fit, n_fit_min,
-                      front_margin, one_sided, plateau_rel, surf_k, sigma, short, cand, mixed,
-                      left, right, counts, rsum, rfirst, rlast, plateau)
+                if valid[s, b]:
+                    some = True
+                    break
+            if not some:
+                # no beam to filter (most detail scans outside structures): what
+                # the two row passes give such a scan, without running them
+                for b in range(n_beams):
+                    seg[s, b] = -1
+                    zeta[s, b] = np.nan
+                    isolated[s, b] = False
+                    short[s, b] = False
+                    cand[s, b] = False
+                    mixed[s, b] = False
+                continue
+            batch[nbat] = s
+            nbat += 1
+            if nbat < 4:
+                continue
+            _segment_rows4(r, valid, batch, cosd, sigma2, q2, gate, min_seg, seg, isolated, zeta,
+                           counts)
+        else:
+            # the last scans, fewer than four
+            for k in range(nbat):
+                _segment_row(r, valid, batch[k], cosd[batch[k]], sigma2, q2, gate, min_seg, seg,
+                             isolated, zeta, counts)
+        for k in range(nbat):
+            t = batch[k]
+            _classify_row(r, rem, has_rem, seg, t, step[t], dmin, dmax, thr, min_seg, window_min,
+                          fp_exit, fp_div, fp_factor, tan_veil, n_ref, n_fit, n_fit_min,
+                          front_margin, one_sided, plateau_rel, surf_k, sigma, short, cand, mixed,
+                          left, right, counts, rsum, rfirst, rlast, plateau)
+        nbat = 0
 
 
 def _steps(step_rad, n_scans: int) -> np.ndarray:
