@@ -600,3 +600,17 @@ def test_read_sick_index_memo_lets_iter_sick_skip_the_crc(tmp_path, monkeypatch)
     np.testing.assert_array_equal(np.concatenate([p.ranges_mm for p in got]),
                                   np.concatenate([p.ranges_mm for p in ref]))
     assert sum(p.stats.crc_failures for p in got) == 1
+
+
+def test_read_sick_index_hands_out_the_beams_it_reads(tmp_path):
+    """on_chunk: one pass gives the index and every scan's beams."""
+    dist = _sparse_stream(tmp_path / "d.rec")
+    plain = sick.read_sick_index(tmp_path / "d.rec")
+    seen = []
+    idx = sick.read_sick_index(tmp_path / "d.rec", on_chunk=seen.append, chunk_scans=1)
+    assert len(seen) > 3
+    for name in ("scan", "host_time_ns", "device_time_us", "transmit_time_us", "telegram_counter",
+                 "scan_counter", "scan_freq_hz", "n_beams"):
+        np.testing.assert_array_equal(getattr(idx, name), getattr(plain, name), err_msg=name)
+    assert idx.stats == plain.stats
+    np.testing.assert_array_equal(np.concatenate([p.ranges_mm for p in seen]), dist * 0.5)
