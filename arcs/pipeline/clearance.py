@@ -84,37 +84,96 @@ DEFAULTS = dict(
 )
 
 
+@njit(cache=True, inline="always")
+def _rq_one(xs_sorted, order, coef, left, right, x, v, i0):
+    """_road_quick at one query, from the previous query's search position
+    ``i0``: (height, left border, right border, i0)."""
+    n = xs_sorted.size
+    # np.searchsorted(xs_sorted, x) (left), walked from the previous
+    # query's (the beams of a scan share their section's neighbourhood)
+    if x != x:
+        i0 = n
+    else:
+        i0 = min(i0, n)
+        while i0 > 0 and xs_sorted[i0 - 1] >= x:
+            i0 -= 1
+        while i0 < n and xs_sorted[i0] < x:
+            i0 += 1
+    i = min(max(i0, 0), n - 1)
+    j = min(max(i - 1, 0), n - 1)
+    k = j if abs(xs_sorted[j] - x) < abs(xs_sorted[i] - x) else i
+    r = order[k]
+    return coef[r, 0] + coef[r, 1] * v + coef[r, 2] * v * v, left[r], right[r], i0
+
+
 @njit(cache=True)
 def _road_quick(xs_sorted, order, coef, left, right, sh_q, v_q):
     """Road profile of the nearest profile cross-section (by sh) at every
     query: height c0 + c1 v + c2 v^2, and that section's road borders."""
-    n = xs_sorted.size
     m = sh_q.size
     hr = np.empty(m)
     le = np.empty(m)
     ri = np.empty(m)
     i0 = 0
     for q in range(m):
-        x = sh_q[q]
-        # np.searchsorted(xs_sorted, x) (left), walked from the previous
-        # query's (the beams of a scan share their section's neighbourhood)
-        if x != x:
-            i0 = n
-        else:
-            i0 = min(i0, n)
-            while i0 > 0 and xs_sorted[i0 - 1] >= x:
-                i0 -= 1
-            while i0 < n and xs_sorted[i0] < x:
-                i0 += 1
-        i = min(max(i0, 0), n - 1)
-        j = min(max(i - 1, 0), n - 1)
-        k = j if abs(xs_sorted[j] - x) < abs(xs_sorted[i] - x) else i
-        r = order[k]
-        v = v_q[q]
-        hr[q] = coef[r, 0] + coef[r, 1] * v + coef[r, 2] * v * v
-        le[q] = left[r]
-        ri[q] = right[r]
+        hr[q], le[q], ri[q], i0 = _rq_one(xs_sorted, order, coef, left, right, sh_q[q], v_q[q], i0)
     return hr, le, ri
+
+
+@njit(cache=True)
+def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
+                     xs_sorted, order, coef, left, right, h_min, h_max, margin, iters,
+                     o_flat, o_core, o_sh, o_ds, o_v, o_h, o_hq):
+    """The overhead points of a cloud in one pass over its usable beams:
+    path coordinates (PathFrame.project_h), height above the road of the
+    nearest profile section (_road_quick), the overhead test, and for those
+    of the chunk's core the contract chainage (PathFrame.project); the same
+    arithmetic as those, without their per-beam temporaries.
+
+    Writes the overhead beams' flat indices to ``o_flat[:n_all]`` (with
+    ``o_core`` telling the core ones) and the core ones' coordinates to
+    ``o_*[:n_core]``.  Returns (n_all, n_core)."""
+    n_path = xp.size
+    nb = usable.size
+    n_all = 0
+    n_core = 0
+    j = 0
+    j3 = 0
+    i0 = 0
+    prev = np.nan
+    prev3 = np.nan
+    for f in range(nb):
+        if not usable[f]:
+            continue
+        r = f // B
+        s = scan_s[r]
+        if not abs(s - prev) < 1.0:          # a new guess far away: search it
+            j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
+        prev = s
+        x0, x1, x2 = xyz[f, 0], xyz[f, 1], xyz[f, 2]
+        sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters)
+        if not np.isfinite(h):
+            continue
+        hr, le, rt, i0 = _rq_one(xs_sorted, order, coef, left, right, sh, v, i0)
+        hov = h - hr
+        if not (hov >= h_min and hov <= h_max and v <= le + margin and v >= rt - margin):
+            continue
+        o_flat[n_all] = f
+        o_core[n_all] = core[r]
+        n_all += 1
+        if not core[r]:
+            continue
+        if not abs(s - prev3) < 1.0:
+            j3 = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
+        prev3 = s
+        s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j3, iters)
+        o_sh[n_core] = sh
+        o_ds[n_core] = s3 - sh
+        o_v[n_core] = v
+        o_h[n_core] = h
+        o_hq[n_core] = hov
+        n_core += 1
+    return n_all, n_core
 
 
 @njit(cache=True)
@@ -248,7 +307,8 @@ class _PointStore:
         return sum(a.nbytes for a in rec.values())
 
     def add(self, **fields) -> None:
-        rec = {name: np.ascontiguousarray(fields[name], dtype) for name, dtype in _OV_FIELDS}
+        # copies: callers pass views of their scratch buffers
+        rec = {name: np.array(fields[name], dtype=dtype) for name, dtype in _OV_FIELDS}
         n = rec["sh"].size
         if n == 0:
             return
@@ -498,43 +558,72 @@ class Analyser:
         for sid, c in clouds.items():
             role = c.role
             k = self._sensor_index(sid, role)
-            if c is P:
-                ri, fl, csh, cv, ch, c_scan_s = p_ri, p_fl, p_sh, p_v, p_h, p_scan_s
-            else:
-                ri, fl, csh, cv, ch, c_scan_s = _road.flat_path_coords(fr, c)
-            if xs_sh_sorted.size == 0 or ri.size == 0:
+            if xs_sh_sorted.size == 0:
                 continue
             ccore = core_of(c)
-            ok = np.isfinite(ch)
-            hr, le, rt = _road_quick(xs_sh_sorted, order, coef, f_left, f_right,
-                                     np.where(ok, csh, 0.0), np.where(ok, cv, 0.0))
-            hov = ch - hr
             m = o["road_margin_m"]
-            with np.errstate(invalid="ignore"):
-                over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
-            _set_flat(c.cls, fl[over], CLS_OVERHEAD)
-            rec = over & ccore[ri]
-            n_rec = int(np.count_nonzero(rec))
-            if n_rec:
-                # what finish() reads, no more: overhead points are most of what
-                # a long survey keeps (a tunnel fills the detail scanner)
-                s_rec = fr.project(c.xyz, c_scan_s[ri[rec]], sel=fl[rec])
-                sh_rec = csh[rec]
-                self.ovs.add(sensor=np.full(n_rec, k, np.int8), sh=sh_rec, ds=s_rec - sh_rec,
-                             v=cv[rec], h=ch[rec], hq=hov[rec])
-                over_sh.append(sh_rec)
-            if c is P and n_rec:
-                # keep whole profile scans that see a structure (cross-section plots)
-                n_over = np.bincount(ri[rec], minlength=S)
-                okP = P.usable & np.isfinite(h)
-                for r in np.flatnonzero(n_over >= 3):   # per scan kept, not per point
-                    okr = okP[r]
-                    self.keep[int(rowmap[r])] = (float(o_sh[r]), float(o_s[r]),
-                                                 v[r][okr].astype(np.float32),
-                                                 h[r][okr].astype(np.float32),
-                                                 c.cls[r][okr].copy())
+            if c is P:
+                ri, fl, csh, cv, ch = p_ri, p_fl, p_sh, p_v, p_h
+                if ri.size == 0:
+                    continue
+                ok = np.isfinite(ch)
+                hr, le, rt = _road_quick(xs_sh_sorted, order, coef, f_left, f_right,
+                                         np.where(ok, csh, 0.0), np.where(ok, cv, 0.0))
+                hov = ch - hr
+                with np.errstate(invalid="ignore"):
+                    over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
+                _set_flat(c.cls, fl[over], CLS_OVERHEAD)
+                rec = over & ccore[ri]
+                n_rec = int(np.count_nonzero(rec))
+                if n_rec:
+                    sh_rec = csh[rec]
+                    s_rec = fr.project(c.xyz, p_scan_s[ri[rec]], sel=fl[rec])
+                    self.ovs.add(sensor=np.full(n_rec, k, np.int8), sh=sh_rec, ds=s_rec - sh_rec,
+                                 v=cv[rec], h=ch[rec], hq=hov[rec])
+                    over_sh.append(sh_rec)
+                    # keep whole profile scans that see a structure (cross-section plots)
+                    n_over = np.bincount(ri[rec], minlength=S)
+                    okP = P.usable & np.isfinite(h)
+                    for r in np.flatnonzero(n_over >= 3):   # per scan kept, not per point
+                        okr = okP[r]
+                        self.keep[int(rowmap[r])] = (float(o_sh[r]), float(o_s[r]),
+                                                     v[r][okr].astype(np.float32),
+                                                     h[r][okr].astype(np.float32),
+                                                     c.cls[r][okr].copy())
+            else:
+                # the other scanners: one compiled pass over their usable beams
+                usable = np.ascontiguousarray(c.usable).reshape(-1)
+                n_use = int(np.count_nonzero(usable))
+                if n_use == 0:
+                    continue
+                b = self._buffers(n_use)
+                xyz = np.ascontiguousarray(c.xyz, float).reshape(-1, 3)
+                n_all, n_rec = _overhead_kernel(
+                    fr.s, fr.p, fr.T, fr.Th, fr._sl_p, fr._sl_T, fr._sl_Th, xyz, usable,
+                    c.shape[1], _road._scan_s(fr, c), np.ascontiguousarray(ccore), xs_sh_sorted, order,
+                    coef, f_left, f_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3,
+                    b["flat"], b["core"], b["sh"], b["ds"], b["v"], b["h"], b["hq"])
+                _set_flat(c.cls, b["flat"][:n_all], CLS_OVERHEAD)
+                if n_rec:
+                    self.ovs.add(sensor=np.full(n_rec, k, np.int8), sh=b["sh"][:n_rec],
+                                 ds=b["ds"][:n_rec], v=b["v"][:n_rec], h=b["h"][:n_rec],
+                                 hq=b["hq"][:n_rec])
+                    over_sh.append(b["sh"][:n_rec].copy())
         front = float(np.nanmax(o_sh)) if np.isfinite(o_sh).any() else -np.inf
         self.rdb.add(*road_pts, np.concatenate(over_sh) if over_sh else np.zeros(0), front)
+
+    def _buffers(self, n: int) -> dict:
+        """Scratch arrays for _overhead_kernel, reused from chunk to chunk
+        (fresh memory is slow to come by; a chunk's overhead points are at
+        most its usable beams)."""
+        b = getattr(self, "_scratch", None)
+        if b is None or b["flat"].size < n:
+            n = int(n * 1.25) + 1024
+            b = self._scratch = dict(flat=np.empty(n, np.int64), core=np.empty(n, np.bool_),
+                                     sh=np.empty(n), ds=np.empty(n, np.float32),
+                                     v=np.empty(n, np.float32), h=np.empty(n, np.float32),
+                                     hq=np.empty(n, np.float32))
+        return b
 
     def _add_coverage(self, clouds, t_core, scans):
         """Record every core scan's place (sh, s) per scanner (coverage)."""

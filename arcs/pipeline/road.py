@@ -153,7 +153,86 @@ class PathFrame:
 # by a short walk from the previous point's instead of a binary search over the whole
 # trajectory per component and Newton step, and no (N, 3) temporaries.  Only
 # the dot product's summation order differs from np.einsum (1 ulp of s).
-# Written out flat: helper calls with array arguments cost ~10x here.
+# The per-point helpers are inlined (inline='always'): a plain call with
+# array arguments costs ~10x here.
+
+@njit(cache=True, inline="always")
+def _p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j, iters):
+    """One point of PathFrame.project from the guess ``s`` and the path
+    segment ``j`` of the previous point: (s, j)."""
+    n = xp.size
+    for _ in range(iters):
+        if s < xp[0]:               # before the path: tangent held, position extrapolated
+            dd = s - xp[0]
+            t0, t1, t2 = T[0, 0], T[0, 1], T[0, 2]
+            p0, p1, p2 = P[0, 0] + dd * t0, P[0, 1] + dd * t1, P[0, 2] + dd * t2
+        elif s >= xp[n - 1]:        # at or past the end (dd = 0 at the end: P exactly)
+            dd = s - xp[n - 1]
+            t0, t1, t2 = T[n - 1, 0], T[n - 1, 1], T[n - 1, 2]
+            p0, p1, p2 = P[n - 1, 0] + dd * t0, P[n - 1, 1] + dd * t1, P[n - 1, 2] + dd * t2
+        else:                       # inside (or NaN: stays NaN)
+            j = min(max(j, 0), n - 2)
+            while xp[j] > s:
+                j -= 1
+            while xp[j + 1] <= s:
+                j += 1
+            dd = s - xp[j]
+            t0 = Tsl[j, 0] * dd + T[j, 0]
+            t1 = Tsl[j, 1] * dd + T[j, 1]
+            t2 = Tsl[j, 2] * dd + T[j, 2]
+            p0 = Psl[j, 0] * dd + P[j, 0]
+            p1 = Psl[j, 1] * dd + P[j, 1]
+            p2 = Psl[j, 2] * dd + P[j, 2]
+        nrm = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        d = (x0 - p0) * (t0 / nrm)
+        d += (x1 - p1) * (t1 / nrm)
+        d += (x2 - p2) * (t2 / nrm)
+        s = s + d
+    return s, j
+
+
+@njit(cache=True, inline="always")
+def _ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters):
+    """One point of PathFrame.project_h from the guess ``s`` and the path
+    segment ``j`` of the previous point: (sh, v, h, j)."""
+    n = xp.size
+    out_s = out_v = out_h = np.nan
+    for it in range(iters + 1):
+        if s < xp[0]:
+            dd = s - xp[0]
+            t0, t1 = Th[0, 0], Th[0, 1]
+            p0, p1, p2 = P[0, 0] + dd * T[0, 0], P[0, 1] + dd * T[0, 1], P[0, 2] + dd * T[0, 2]
+        elif s >= xp[n - 1]:
+            dd = s - xp[n - 1]
+            t0, t1 = Th[n - 1, 0], Th[n - 1, 1]
+            p0 = P[n - 1, 0] + dd * T[n - 1, 0]
+            p1 = P[n - 1, 1] + dd * T[n - 1, 1]
+            p2 = P[n - 1, 2] + dd * T[n - 1, 2]
+        else:
+            j = min(max(j, 0), n - 2)
+            while xp[j] > s:
+                j -= 1
+            while xp[j + 1] <= s:
+                j += 1
+            dd = s - xp[j]
+            t0 = Thsl[j, 0] * dd + Th[j, 0]
+            t1 = Thsl[j, 1] * dd + Th[j, 1]
+            p0 = Psl[j, 0] * dd + P[j, 0]
+            p1 = Psl[j, 1] * dd + P[j, 1]
+            p2 = Psl[j, 2] * dd + P[j, 2]
+        nrm = np.sqrt(t0 * t0 + t1 * t1)
+        t0 = t0 / nrm
+        t1 = t1 / nrm
+        d0 = x0 - p0
+        d1 = x1 - p1
+        if it < iters:
+            s = s + (d0 * t0 + d1 * t1)
+        else:
+            out_s = s
+            out_v = -d0 * t1 + d1 * t0
+            out_h = x2 - p2
+    return out_s, out_v, out_h, j
+
 
 @njit(cache=True)
 def _project_3d(xp, P, T, Psl, Tsl, xyz, sel, s0, iters):
@@ -168,34 +247,7 @@ def _project_3d(xp, P, T, Psl, Tsl, xyz, sel, s0, iters):
         s = s0[i]
         if i == 0 or not abs(s - s0[i - 1]) < 1.0:     # a new guess far away: search it
             j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n - 2)
-        for _ in range(iters):
-            if s < xp[0]:               # before the path: tangent held, position extrapolated
-                dd = s - xp[0]
-                t0, t1, t2 = T[0, 0], T[0, 1], T[0, 2]
-                p0, p1, p2 = P[0, 0] + dd * t0, P[0, 1] + dd * t1, P[0, 2] + dd * t2
-            elif s >= xp[n - 1]:        # at or past the end (dd = 0 at the end: P exactly)
-                dd = s - xp[n - 1]
-                t0, t1, t2 = T[n - 1, 0], T[n - 1, 1], T[n - 1, 2]
-                p0, p1, p2 = P[n - 1, 0] + dd * t0, P[n - 1, 1] + dd * t1, P[n - 1, 2] + dd * t2
-            else:                       # inside (or NaN: stays NaN)
-                j = min(max(j, 0), n - 2)
-                while xp[j] > s:
-                    j -= 1
-                while xp[j + 1] <= s:
-                    j += 1
-                dd = s - xp[j]
-                t0 = Tsl[j, 0] * dd + T[j, 0]
-                t1 = Tsl[j, 1] * dd + T[j, 1]
-                t2 = Tsl[j, 2] * dd + T[j, 2]
-                p0 = Psl[j, 0] * dd + P[j, 0]
-                p1 = Psl[j, 1] * dd + P[j, 1]
-                p2 = Psl[j, 2] * dd + P[j, 2]
-            nrm = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-            d = (xyz[k, 0] - p0) * (t0 / nrm)
-            d += (xyz[k, 1] - p1) * (t1 / nrm)
-            d += (xyz[k, 2] - p2) * (t2 / nrm)
-            s = s + d
-        out[i] = s
+        out[i], j = _p3_one(xp, P, T, Psl, Tsl, xyz[k, 0], xyz[k, 1], xyz[k, 2], s, j, iters)
     return out
 
 
@@ -214,41 +266,10 @@ def _project_h(xp, P, T, Th, Psl, Thsl, xyz, sel, s0, iters):
         s = s0[i]
         if i == 0 or not abs(s - s0[i - 1]) < 1.0:     # a new guess far away: search it
             j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n - 2)
-        for it in range(iters + 1):
-            if s < xp[0]:
-                dd = s - xp[0]
-                t0, t1 = Th[0, 0], Th[0, 1]
-                p0, p1, p2 = P[0, 0] + dd * T[0, 0], P[0, 1] + dd * T[0, 1], P[0, 2] + dd * T[0, 2]
-            elif s >= xp[n - 1]:
-                dd = s - xp[n - 1]
-                t0, t1 = Th[n - 1, 0], Th[n - 1, 1]
-                p0 = P[n - 1, 0] + dd * T[n - 1, 0]
-                p1 = P[n - 1, 1] + dd * T[n - 1, 1]
-                p2 = P[n - 1, 2] + dd * T[n - 1, 2]
-            else:
-                j = min(max(j, 0), n - 2)
-                while xp[j] > s:
-                    j -= 1
-                while xp[j + 1] <= s:
-                    j += 1
-                dd = s - xp[j]
-                t0 = Thsl[j, 0] * dd + Th[j, 0]
-                t1 = Thsl[j, 1] * dd + Th[j, 1]
-                p0 = Psl[j, 0] * dd + P[j, 0]
-                p1 = Psl[j, 1] * dd + P[j, 1]
-                p2 = Psl[j, 2] * dd + P[j, 2]
-            nrm = np.sqrt(t0 * t0 + t1 * t1)
-            t0 = t0 / nrm
-            t1 = t1 / nrm
-            d0 = xyz[k, 0] - p0
-            d1 = xyz[k, 1] - p1
-            if it < iters:
-                s = s + (d0 * t0 + d1 * t1)
-            else:
-                out_s[i] = s
-                out_v[i] = -d0 * t1 + d1 * t0
-                out_h[i] = xyz[k, 2] - p2
+        out_s[i], out_v[i], out_h[i], j = _ph_one(xp, P, T, Th, Psl, Thsl, xyz[k, 0], xyz[k, 1],
+                                                  xyz[k, 2], s, j, iters)
     return out_s, out_v, out_h
+
 
 def cloud_path_coords(frame: PathFrame, cloud: SensorCloud, with_s: bool = True):
     """Path coordinates of every beam of a cloud.

@@ -23,6 +23,12 @@ def _lanes(res):
             for st in res.structures]
 
 
+def _points(res):
+    """The structures' points as the report draws them (plan view): the
+    same for the same chunking."""
+    return [(det["plan_s_m"].tolist(), det["plan_clearance_m"].tolist()) for det in res.details]
+
+
 def _drop_empty(cloud):
     """The cloud without its scans that hold no usable echo (as arcs process
     passes them), and (t0, origin) of every scan."""
@@ -44,15 +50,24 @@ def test_spilled_chunked_equals_whole(survey, tmp_path):
 
     # a zero budget writes every chunk's overhead points to disk
     an = Analyser(fake_session(), traj, {"overhead_budget_mb": 0.0, "scratch_dir": str(tmp_path)})
-    edges = np.linspace(traj.t[0], traj.t[-1] + 1, 9)
+    edges = np.linspace(traj.t[0], traj.t[-1] + 1, 31)
     for a, b in zip(edges[:-1], edges[1:], strict=True):
         an.add_chunk(slice_clouds(clouds, a, b), t_core=(a, b))
+    # and in memory, chunk records side by side (no record may share a
+    # buffer with the next chunk's)
+    mem = Analyser(fake_session(), traj)
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        mem.add_chunk(slice_clouds(clouds, a, b), t_core=(a, b))
+    assert mem.ovs.spilled == 0 and len(mem.ovs.records) > 2
+    in_memory = mem.finish()
+    assert _lanes(in_memory) == _lanes(ref)
     spilled_dirs = os.listdir(tmp_path)
     assert spilled_dirs, "nothing was written to the scratch folder"
     res = an.finish()
     assert an.ovs.spilled > 0
     assert os.listdir(tmp_path) == [], "the scratch folder was not cleaned up"
     assert _lanes(res) == _lanes(ref)
+    assert _points(res) == _points(in_memory)
 
 
 def test_empty_scans_left_out(survey):
