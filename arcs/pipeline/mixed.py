@@ -977,11 +977,27 @@ def flag_mixed(scanset, sensor_cfg=None, options=None, config: MixedConfig | Non
     if not cfg.enabled or r_mm.size == 0:
         return np.zeros(r_mm.shape, bool)
     bad = gate_implausible(scanset, config=cfg) if implausible is None else implausible
-    valid = ~np.asarray(bad, dtype=bool) & (r_mm > 0) & np.isfinite(r_mm)
+    bad = np.asarray(bad, dtype=np.bool_)
+    if bad.shape != r_mm.shape:
+        raise ValueError(f"implausible mask shape {bad.shape} differs from range shape {r_mm.shape}")
+    r_m = np.empty(r_mm.shape)
+    valid = np.empty(r_mm.shape, np.bool_)
+    _filter_input(r_mm, bad, r_m, valid)
     step = np.radians(np.asarray(scanset.step_deg, dtype=np.float64))
     rssi = scanset.rssi
     if rssi is None and cfg.use_reflectivity:
         log.warning("%s: no RSSI channel; mixed pixels detected from range only",
                     getattr(scanset, "sensor", "?"))
-    return detect_mixed(r_mm * 1e-3, rssi, step, cfg, valid=valid,
+    return detect_mixed(r_m, rssi, step, cfg, valid=valid,
                         rssi_bits=int(getattr(scanset, "rssi_bits", 8) or 8))
+
+
+@njit(cache=True, nogil=True)
+def _filter_input(r_mm, bad, r_m, valid):      # pragma: no cover - compiled
+    """Ranges in metres and the beams the EKF may use (an echo, not
+    implausible), in one pass."""
+    for s in range(r_mm.shape[0]):
+        for b in range(r_mm.shape[1]):
+            v = r_mm[s, b]
+            r_m[s, b] = v * 1e-3
+            valid[s, b] = (not bad[s, b]) and v > 0 and np.isfinite(v)

@@ -649,11 +649,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     # downstream uses them
                     if bad is None:
                         bad = np.asarray(gate_mod.gate_implausible(sub, sc, hook_opts), dtype=bool)
-                    noise = bad & cloud.valid
-                    cloud.valid &= ~bad
-                    cloud.mixed &= cloud.valid
-                    cloud.cls[noise] = CLS_NOISE
-                    cloud.extra["noise"] = noise
+                    cloud.extra["noise"] = _mark_noise(bad, cloud)
                 clouds[sid] = cloud
                 timer.add("georef", t)
             if analyser is not None and scans:
@@ -732,6 +728,30 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     log.info("processed %s: %.1f m, %d structures in %.1f s", session.id, distance, len(structures),
              timer.t["total"])
     return ProcessResult(out, results, quality, timer.t, n_points, n_model)
+
+
+def _mark_noise(bad, cloud):
+    """Valid beams the implausible gate flags become noise: no longer valid
+    nor mixed, class noise.  Returns the noise mask (one pass)."""
+    bad = np.ascontiguousarray(bad, dtype=np.bool_)
+    if bad.shape != cloud.valid.shape:
+        raise ValueError(f"{cloud.sensor}: implausible mask {bad.shape} for a cloud of {cloud.valid.shape}")
+    noise = np.empty(bad.shape, np.bool_)
+    _mark_noise_kernel(bad, cloud.valid, cloud.mixed, cloud.cls, CLS_NOISE, noise)
+    return noise
+
+
+@numba.njit(cache=True, nogil=True)
+def _mark_noise_kernel(bad, valid, mixed, cls, noise_code, noise):      # pragma: no cover - compiled
+    for i in range(bad.shape[0]):
+        for j in range(bad.shape[1]):
+            nz = bad[i, j] and valid[i, j]
+            noise[i, j] = nz
+            if bad[i, j]:
+                valid[i, j] = False
+            mixed[i, j] = mixed[i, j] and valid[i, j]
+            if nz:
+                cls[i, j] = noise_code
 
 
 def _model_points(c, sparse, dense):
