@@ -122,7 +122,7 @@ def _road_quick(xs_sorted, order, coef, left, right, sh_q, v_q):
 
 @njit(cache=True)
 def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
-                     xs_sorted, order, coef, left, right, h_min, h_max, margin, iters,
+                     xs_sorted, order, coef, left, right, h_min, h_max, margin, iters_h, iters_3d,
                      o_flat, o_core, o_sh, o_ds, o_v, o_h, o_hq):
     """The overhead points of a cloud in one pass over its usable beams:
     path coordinates (PathFrame.project_h), height above the road of the
@@ -151,7 +151,7 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
             j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
         prev = s
         x0, x1, x2 = xyz[f, 0], xyz[f, 1], xyz[f, 2]
-        sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters)
+        sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters_h)
         if not np.isfinite(h):
             continue
         hr, le, rt, i0 = _rq_one(xs_sorted, order, coef, left, right, sh, v, i0)
@@ -166,7 +166,7 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
         if not abs(s - prev3) < 1.0:
             j3 = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
         prev3 = s
-        s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j3, iters)
+        s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j3, iters_3d)
         o_sh[n_core] = sh
         o_ds[n_core] = s3 - sh
         o_v[n_core] = v
@@ -601,7 +601,7 @@ class Analyser:
                 n_all, n_rec = _overhead_kernel(
                     fr.s, fr.p, fr.T, fr.Th, fr._sl_p, fr._sl_T, fr._sl_Th, xyz, usable,
                     c.shape[1], _road._scan_s(fr, c), np.ascontiguousarray(ccore), xs_sh_sorted, order,
-                    coef, f_left, f_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3,
+                    coef, f_left, f_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3, 3,
                     b["flat"], b["core"], b["sh"], b["ds"], b["v"], b["h"], b["hq"])
                 _set_flat(c.cls, b["flat"][:n_all], CLS_OVERHEAD)
                 if n_rec:
