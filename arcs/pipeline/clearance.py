@@ -72,10 +72,11 @@ DEFAULTS = dict(
     road_rad_s=0.8, road_rad_v=0.25,
     road_unseen_per_m=0.01,  # road height sigma per m from the nearest road point or wheel track
     min_fit_pts=3,
-    support_m=0.06,
-    sparse_pts=6,            # fewer points than this in a fit: add their spread to its sigma          # 3D radius in which a lone low point needs 2 neighbours
-    refit_grow=2.0,
-    cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object          # the minimum's refit neighbourhood, x the fit neighbourhood
+    support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours
+    sparse_pts=6,            # fewer points than this in a fit: add their spread to its sigma
+    sparse_k_up=1.0,         # window above a thin object's lowest point (sigma): its bottom, not its side
+    refit_grow=2.0,          # the minimum's refit neighbourhood, x the fit neighbourhood
+    cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
     posted_match_m=150.0,
 )
 
@@ -533,6 +534,24 @@ class Analyser:
         weak = (nn < o["min_fit_pts"]) & ~supported
         a[weak] = np.nan
         se[weak] = np.nan
+        # a thin object seen by a few beams of one scan (the bottom of a
+        # hanging pole): the window above its lowest point holds the beams
+        # climbing its side a few cm apart, and a fit through them is
+        # biased high by a fraction of that spacing.  Refit from the point
+        # itself with a window only sparse_k_up sigma high: the points of the
+        # bottom face (same height within the noise) stay, the side's go.
+        # The lowest beam on an object has its next beam as its only close
+        # neighbour (the beam before it missed), so one neighbour suffices
+        # here, as long as the point lies inside its own fit's window (a
+        # pair of stray echoes below a surface does not).
+        with np.errstate(invalid="ignore"):
+            thin = (nn < o["sparse_pts"]) & (sup >= 1) & (a - q_h <= 4.0 * sig)
+        if thin.any():
+            qt = q_idx[thin]
+            at, set_, nt, rt = _road.local_fit(ov["sh"][qt], ov["v"][qt], P_s, P_v, P_h, rs, rv, sig,
+                                               tree=tree, min_n=1, start=ov["h"][qt],
+                                               k_up=o["sparse_k_up"])
+            a[thin], se[thin], nn[thin], rms[thin] = at, set_, nt, rt
         # few points in the window (the low end of a thin pole, an edge seen
         # by one or two beams): the fit is as uncertain as their spread
         few = nn < o["sparse_pts"]
