@@ -300,6 +300,75 @@ class Truth:
                 return s
         raise KeyError(sid)
 
+    def lane_profile(self, sid: int, lane: int, ds: float = 0.05,
+                     du: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+        """True clearance profile of one lane along structure ``sid``.
+
+        Cross-sections every ``ds`` m of road along the structure's overhead
+        extent (and at every slab edge); in each, the smallest clearance over
+        offsets every ``du`` m across the lane (and at every slab edge
+        inside it).  Only this structure's surfaces count.
+
+        Returns
+        -------
+        chainage : (n,) chainage of each cross-section's lowest place (m)
+        clearance : (n,) its clearance (m); inf where nothing of the
+            structure is above the lane
+        """
+        w = self.world
+        j = next((k for k, st in enumerate(w.structures) if st.id == sid), None)
+        if j is None:
+            raise KeyError(sid)
+        st = w.structures[j]
+        ov = [sl for sl in st.slabs if sl.overhead]
+        if not ov:
+            return np.zeros(0), np.zeros(0)
+        xa, xb = min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+        xe = np.array([v for sl in ov for v in (sl.xa, sl.xb)])
+        xi = np.concatenate([np.arange(xa, xb, ds), [xb], xe + 1e-7, xe - 1e-7])
+        xi = np.unique(xi[(xi >= xa) & (xi <= xb)])
+        b = self.lane_bounds
+        u0, u1 = b[lane - 1], b[lane]
+        ue = np.array([v for sl in ov for v in (sl.ua, sl.ub)])
+        uu = np.concatenate([np.arange(u0, u1, du), [u1], ue + 1e-7, ue - 1e-7])
+        uu = np.unique(uu[(uu >= u0) & (uu <= u1)])
+        rowmin = np.full(xi.size, np.inf)
+        rowpt = np.zeros((xi.size, 3))
+        step = max(1, 400_000 // uu.size)       # bounded temporaries
+        for c0 in range(0, xi.size, step):
+            S, U = np.meshgrid(st.s0 + xi[c0:c0 + step], uu, indexing="ij")
+            p = w.road_point(S.ravel(), U.ravel())
+            zu, kk = w.underside(p[:, 0], p[:, 1])
+            mine = (kk >= 0) & (w.slab_struct[np.maximum(kk, 0)] == j)
+            clr = np.where(mine, zu - p[:, 2], np.inf).reshape(S.shape)
+            ia = np.argmin(clr, axis=1)
+            rows = np.arange(S.shape[0])
+            rowmin[c0:c0 + S.shape[0]] = clr[rows, ia]
+            flat = rows * uu.size + ia
+            rowpt[c0:c0 + S.shape[0]] = np.column_stack([p[flat, 0], p[flat, 1],
+                                                         np.where(np.isfinite(zu[flat]), zu[flat],
+                                                                  p[flat, 2])])
+        q = rowpt - self.origin_world
+        return self.chainage_of(q[:, 0], q[:, 1], q[:, 2]), rowmin
+
+    def tied_chainages(self, sid: int, lane: int, tol_m: float = 0.005,
+                       ref: float | None = None) -> np.ndarray:
+        """Chainages of the cross-sections of a lane (:meth:`lane_profile`)
+        whose clearance is within ``tol_m`` of ``ref`` (default: the lane's
+        minimum over the scanned points, else the dense minimum).
+
+        A flat underside has no single place of its minimum: a measured
+        minimum anywhere along these chainages is in the right place.
+        """
+        if ref is None:
+            ln = next(x for x in self.structure(sid)["lanes"] if x["lane"] == lane)
+            m = (ln.get("scanned") or {}).get("overall") or ln.get("dense")
+            if m is None:
+                return np.zeros(0)
+            ref = m["clearance_m"]
+        c, clr = self.lane_profile(sid, lane)
+        return c[clr <= ref + tol_m]
+
 
 def load_truth(session_dir: str | os.PathLike) -> Truth:
     """Load ``truth.json`` + ``truth.npz`` of a simulated session and rebuild its world."""
