@@ -34,6 +34,10 @@ class Scene:
     deck: tuple | None = (50.0, 62.0, 4.6)   # x0, x1, underside height above road at y=0
     deck_tilt: float = 0.01           # underside z += tilt * y (m/m)
     beam: tuple | None = None         # (x0, x1, y0, y1, height) a lower girder
+    # hanging poles (x0, x1, y0, y1, bottom height): boxes from their bottom
+    # up to the deck, with sides (a thin pole is seen by one scan: its
+    # bottom face and the beams climbing its side)
+    poles: tuple = ()
     lane_change: tuple | None = None  # (x_start, x_end, dy)
     y0: float = 0.0                   # vehicle lateral start
     wobble: float = 0.04              # lateral sway amplitude (m)
@@ -121,6 +125,23 @@ def _scan(sc: Scene, rng, traj, sensor, role, lever, f, phi_deg, rmax, noise):
             with np.errstate(invalid="ignore"):
                 r = np.where(up & np.isfinite(zu), (zu - oz) / dz, np.inf)
         r_up = np.where(np.isfinite(r) & (r > 0), r, np.inf)
+    for x0, x1, ya, yb, hp in sc.poles:
+        # exact ray / box intersection in the scan plane (x = ox per beam)
+        y0, y1 = min(ya, yb), max(ya, yb)
+        zb = road_z(sc, ox, np.zeros_like(ox)) + hp
+        ztop = under_z(sc, ox, np.full_like(ox, 0.5 * (y0 + y1)))
+        inx = (ox >= x0) & (ox <= x1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rb = (zb - oz) / dz
+            yb_ = oy + rb * dy
+            hit = inx & (dz > 0) & (rb > 0) & (yb_ >= y0) & (yb_ <= y1)
+            r_p = np.where(hit, rb, np.inf)
+            for ys in (y0, y1):
+                rs_ = (ys - oy) / dy
+                zs = oz + rs_ * dz
+                hit = inx & (rs_ > 0) & (zs >= zb) & (zs <= ztop)
+                r_p = np.minimum(r_p, np.where(hit, rs_, np.inf))
+        r_up = np.minimum(r_up, r_p)
     r_true = np.minimum(r_road, r_up)
     hit_road = r_road <= r_up
     valid = np.isfinite(r_true) & (r_true < rmax)
@@ -247,13 +268,20 @@ def run_session(session_dir, out_dir, options=None, mixed_filter=True):  # pragm
     return res, got.get("an"), got.get("res")
 
 
-def compare(session_dir, results, analysis=None):
-    """Rows of the error table: one per true structure x lane."""
+def compare(session_dir, results, analysis=None, tie_m=0.005):
+    """Rows of the error table: one per true structure x lane.
+
+    ``ch_tied_err`` (m): distance of the found minimum's chainage from the
+    nearest place tied with the true minimum (clearance within ``tie_m`` of
+    it; ``ch_tied2_err`` the same within 2 mm); ``ch_err`` from the single
+    lowest scanned point.
+    """
     from arcs.sim.truth import load_truth
 
     tr = load_truth(session_dir)
     rows = []
     found = results["structures"]
+    matched = set()
     for ts in tr.structures:
         # the found structure overlapping the true one
         best = None
@@ -263,6 +291,8 @@ def compare(session_dir, results, analysis=None):
             if ov > -1.0 and (best is None or ov > best[0]):
                 best = (ov, fs)
         fs = best[1] if best else None
+        if fs:
+            matched.add(fs["id"])
         for tl in ts["lanes"]:
             sc = tl["scanned"]["overall"]
             row = dict(structure=ts["id"], kind=ts["kind"], lane=tl["lane"],
@@ -274,14 +304,38 @@ def compare(session_dir, results, analysis=None):
             if fs:
                 fl = next((x for x in fs["lanes"] if x["lane"] == tl["lane"]), None)
             if fl and sc:
+                # a flat underside has no single place of its minimum: the
+                # chainage is right within 1 m of the places tied with it:
+                # the scanned points within 2 mm (truth.json; older truths:
+                # the lowest point only) and the cross-sections of the true
+                # geometry whose clearance over the lane is within tie_m
+                lo, hi = sc.get("near_min_chainage_m") or (sc["chainage_m"], sc["chainage_m"])
+                c = fl["chainage_m"]
+                d_pts = max(lo - c, c - hi, 0.0)
+                pc, pclr = tr.lane_profile(ts["id"], tl["lane"])
+
+                def d_tied(tol, pc=pc, pclr=pclr, c=c, d_pts=d_pts, ref=sc["clearance_m"]):
+                    tc = pc[pclr <= ref + tol]
+                    return min(d_pts, float(np.min(np.abs(tc - c))) if tc.size else np.inf)
+
                 row.update(clearance=fl["clearance_m"], unc=fl["uncertainty_m"],
                            err=fl["clearance_m"] - sc["clearance_m"],
-                           ch_err=fl["chainage_m"] - sc["chainage_m"],
+                           ch_err=c - sc["chainage_m"],
+                           ch_lo=lo, ch_hi=hi, ch_tied_err=d_tied(tie_m), ch_tied2_err=d_tied(0.002),
                            off_err=fl["offset_from_left_border_m"] - sc["offset_m"],
                            sensor=fl["sensor"], true_sensor=sc.get("sensor"))
                 row["z"] = row["err"] / max(fl["uncertainty_m"], 1e-6)
             rows.append(row)
-    lane_err = None
+        if fs:
+            # lanes reported that the truth does not have (invented lanes)
+            true_lanes = {tl["lane"] for tl in ts["lanes"]}
+            extra = [x["lane"] for x in fs["lanes"] if x["lane"] not in true_lanes]
+            for r in rows:
+                if r["structure"] == ts["id"]:
+                    r["extra_lanes"] = extra
+    # found structures that overlap no true one (invented)
+    lane_err = dict(structures_true=len(tr.structures), structures_found=len(found),
+                    structures_invented=len([fs for fs in found if fs["id"] not in matched]))
     if analysis is not None and "lane_chainage" in tr.arrays:
         lc, lo = tr.arrays["lane_chainage"], tr.arrays["lane_line_offsets"]
         ch = analysis.lanes["chainage_m"]
@@ -293,7 +347,7 @@ def compare(session_dir, results, analysis=None):
         errs = np.full(inside.sum(), np.inf)
         if got.shape[1] >= tru.shape[1]:
             errs[n_ok] = np.nanmax(np.abs(got[n_ok][:, :tru.shape[1]] - tru[n_ok]), axis=1)
-        lane_err = dict(sections=int(inside.sum()), right_count=float(np.mean(n_ok)),
+        lane_err.update(sections=int(inside.sum()), right_count=float(np.mean(n_ok)),
                         within_0_2=float(np.mean(errs <= 0.2)), max_err=float(np.max(errs[n_ok]))
                         if n_ok.any() else None)
     return rows, lane_err
@@ -301,7 +355,7 @@ def compare(session_dir, results, analysis=None):
 
 def print_table(rows, lane_err=None, out=sys.stdout):  # pragma: no cover
     cols = ("structure", "kind", "found_kind", "lane", "true_scanned", "clearance", "err", "unc", "z",
-            "ch_err", "off_err", "sensor", "true_sensor", "start_err", "end_err")
+            "ch_err", "ch_tied_err", "off_err", "sensor", "true_sensor", "start_err", "end_err")
     print(" ".join(f"{c:>11s}" for c in cols), file=out)
     for r in rows:
         vals = []
@@ -313,17 +367,134 @@ def print_table(rows, lane_err=None, out=sys.stdout):  # pragma: no cover
         print("lanes:", lane_err, file=out)
 
 
-def evaluate_sessions(paths):  # pragma: no cover - needs the simulator
-    """Run the Analyser on simulated sessions and print the error table."""
+def scene_of(session_dir) -> str:
+    """The simulator scene name of a simulated session (truth.json)."""
+    import json as _json
+
+    meta = _json.loads((Path(session_dir) / "truth.json").read_text())
+    return str(meta["scene"].get("name") or Path(session_dir).name)
+
+
+SUMMARY_COLS = ("scene", "sess", "struct", "invent", "kind_ok", "lanes", "le15mm", "max_err", "rms",
+                "bias", "max_z", "in_3sig", "ch_1m", "ch2_1m", "ch_pt_1m", "max_doff", "bnd_0.2",
+                "max_dbnd", "n_lanes_ok")
+
+
+def summarize(evals) -> str:
+    """The error table per scene and over all, as text.
+
+    Parameters
+    ----------
+    evals : iterable of (scene, rows, lane_err)
+        ``rows`` and ``lane_err`` as :func:`compare` returns them.
+
+    Columns: sessions; true structures found / true (``invent``: found
+    structures overlapping no true one); kind right; lanes measured / true;
+    lanes with |err| <= 15 mm; max |err| and rms and mean error (mm, against
+    the minimum over the scanned points); max |err| / uncertainty_m;
+    fraction of lanes with |err| <= 3 uncertainty_m; fraction whose chainage
+    lies within 1 m of a place tied with the true minimum (a flat underside
+    has no single place of its minimum; see :func:`compare`): within 5 mm
+    (``ch_1m``), within 2 mm (``ch2_1m``) and, for reference, within 1 m of
+    the single lowest scanned point (``ch_pt_1m``); max |error|
+    of the minimum's offset from the left border (m; ambiguous where the
+    underside is level across the lane); fraction of cross-sections whose
+    lane boundaries are all within 0.2 m, their max error (m); fraction of
+    cross-sections with the right number of lanes (an invented lane fails).
+    """
+    by = {}
+    for scene, rows, le in evals:
+        d = by.setdefault(scene, dict(sess=0, rows=[], le=[]))
+        d["sess"] += 1
+        d["rows"] += list(rows)
+        d["le"].append(le or {})
+    allrows = [r for d in by.values() for r in d["rows"]]
+    by["ALL"] = dict(sess=sum(d["sess"] for d in by.values()), rows=allrows,
+                     le=[x for d in by.values() for x in d["le"]])
+
+    def line(name, d):
+        rows, les = d["rows"], d["le"]
+        meas = [r for r in rows if r.get("err") is not None]
+        e = np.array([r["err"] for r in meas])
+        z = np.array([r["z"] for r in meas])
+        st = {}
+        for r in rows:      # one entry per session x true structure
+            st[(r.get("_sess"), r["structure"])] = r
+        n_true = sum(x.get("structures_true", 0) for x in les)
+        found = sum(1 for r in st.values() if r["found_kind"] is not None)
+        kind_ok = sum(1 for r in st.values() if r["found_kind"] == r["kind"])
+        inv = sum(x.get("structures_invented", 0) for x in les)
+        ch = np.array([r["ch_tied_err"] <= 1.0 for r in meas])
+        ch2 = np.array([r["ch_tied2_err"] <= 1.0 for r in meas])
+        chp = np.array([abs(r["ch_err"]) <= 1.0 for r in meas])
+        doff = np.array([abs(r["off_err"]) for r in meas])
+        bnd = [x["within_0_2"] for x in les if "within_0_2" in x]
+        mb = [x["max_err"] for x in les if x.get("max_err") is not None]
+        nl = [x["right_count"] for x in les if "right_count" in x]
+        def f(a, k):
+            return f"{k(a):.3f}" if len(a) else "-"
+
+        vals = [name, str(d["sess"]), f"{found}/{n_true}", str(inv), f"{kind_ok}/{len(st)}",
+                f"{len(meas)}/{len(rows)}", str(int(np.sum(np.abs(e) <= 0.015))),
+                f"{1000 * np.abs(e).max():.1f}" if e.size else "-",
+                f"{1000 * np.sqrt(np.mean(e ** 2)):.1f}" if e.size else "-",
+                f"{1000 * e.mean():+.1f}" if e.size else "-",
+                f"{np.abs(z).max():.2f}" if z.size else "-",
+                f(z, lambda a: np.mean(np.abs(a) <= 3)), f(ch, np.mean), f(ch2, np.mean), f(chp, np.mean),
+                f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min)]
+        return vals
+
+    table = [list(SUMMARY_COLS)] + [line(k, d) for k, d in by.items()]
+    w = [max(len(r[i]) for r in table) for i in range(len(SUMMARY_COLS))]
+    out = [" ".join(c.rjust(w[i]) for i, c in enumerate(r)) for r in table]
+    note = ("units: max_err, rms, bias mm (measured - minimum over the scanned points); max_z = max "
+            "|err|/uncertainty_m; in_3sig = fraction |err| <= 3 uncertainty_m; ch_1m = fraction of "
+            "lane minima whose chainage lies within 1 m of a place tied with the true minimum (a "
+            "cross-section whose true clearance over the lane is within 5 mm of it, or a scanned "
+            "point within 2 mm), ch2_1m the same with 2 mm, ch_pt_1m against the single lowest "
+            "scanned point only; max_doff "
+            "m = max |offset error| of the minimum; bnd_0.2 = min over sessions of the fraction of "
+            "cross-sections with every lane boundary within 0.2 m, max_dbnd m their max error; "
+            "n_lanes_ok = min fraction of cross-sections with the true number of lanes")
+    return "\n".join(out) + "\n" + note + "\n"
+
+
+def evaluate_sessions(paths, summary=False, out=None):  # pragma: no cover - needs the simulator
+    """Run the Analyser on simulated sessions and print the error table
+    (per session; with ``summary`` also the table per scene, written to
+    ``out`` when given)."""
     import tempfile
 
+    evals = []
     for p in paths:
         with tempfile.TemporaryDirectory() as tmp:
             res, an, analysis = run_session(p, Path(tmp) / "out")
             rows, lane_err = compare(p, res, analysis)
+            for r in rows:
+                r["_sess"] = str(p)
             print(f"== {p}")
             print_table(rows, lane_err)
+            evals.append((scene_of(p), rows, lane_err))
+    if summary:
+        text = summarize(evals)
+        print(text)
+        if out:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            Path(out).write_text(text)
+    return evals
+
+
+def main(argv=None):  # pragma: no cover
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m tests.pipeline.clearance_eval",
+                                 description="error table of arcs process against the simulator's truth")
+    ap.add_argument("sessions", nargs="+", help="simulated session folders (arcs simulate)")
+    ap.add_argument("--summary", action="store_true", help="also the table per scene")
+    ap.add_argument("--out", help="write the summary table to this file")
+    a = ap.parse_args(argv)
+    evaluate_sessions(a.sessions, summary=a.summary or bool(a.out), out=a.out)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    evaluate_sessions(sys.argv[1:])
+    main()
