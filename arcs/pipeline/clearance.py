@@ -75,6 +75,8 @@ DEFAULTS = dict(
     support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours
     sparse_pts=6,            # fewer points than this in a fit: add their spread to its sigma
     sparse_k_up=1.0,         # window above a thin object's lowest point (sigma): its bottom, not its side
+    same_scan_m=0.02,        # points this close along are of the same scan (a side above a point)
+    side_max_m=0.3,          # ... up to this high above it
     refit_grow=2.0,          # the minimum's refit neighbourhood, x the fit neighbourhood
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
     posted_match_m=150.0,
@@ -499,7 +501,9 @@ class Analyser:
         return out, se
 
     def _fit_sensor(self, k, pts_idx, q_idx, ov):
-        """Underside fits of sensor k's points at candidate points."""
+        """Underside fits of sensor k's points at candidate points: (a, se,
+        nn, rms, tree, thin); ``thin``: fitted as the bottom of a thin object
+        (see below)."""
         o = self.o
         role = self.roles[self.sensors[k]]
         rs, rv = _opt(o, "fit_rad_s", role), _opt(o, "fit_rad_v", role)
@@ -527,6 +531,13 @@ class Analyser:
         qi = np.repeat(np.arange(len(lists)), counts)
         d2 = (P_s[nb] - q_s[qi]) ** 2 + (P_v[nb] - q_v[qi]) ** 2 + (P_h[nb] - q_h[qi]) ** 2
         sup = np.bincount(qi[d2 <= r_sup * r_sup], minlength=len(lists)) - 1
+        # a side climbing from the point: beams of the same scan straight
+        # above it (within support_m across), higher than the noise spread
+        # (two of them: one is a noise pair now and then)
+        dh = P_h[nb] - q_h[qi]
+        up = (np.abs(P_s[nb] - q_s[qi]) <= o["same_scan_m"]) & (np.abs(P_v[nb] - q_v[qi]) <= r_sup) & \
+            (dh > 2.0 * sig) & (dh <= o["side_max_m"])
+        side = np.bincount(qi[up], minlength=len(lists)) >= 2
         supported = sup >= 2
         start = np.where(supported, ov["h"][q_idx] + sig, np.nan)
         a, se, nn, rms = _road.local_fit(ov["sh"][q_idx], ov["v"][q_idx], P_s, P_v, P_h, rs, rv, sig,
@@ -542,10 +553,10 @@ class Analyser:
         # bottom face (same height within the noise) stay, the side's go.
         # The lowest beam on an object has its next beam as its only close
         # neighbour (the beam before it missed), so one neighbour suffices
-        # here, as long as the point lies inside its own fit's window (a
-        # pair of stray echoes below a surface does not).
-        with np.errstate(invalid="ignore"):
-            thin = (nn < o["sparse_pts"]) & (sup >= 1) & (a - q_h <= 4.0 * sig)
+        # here; its first fit, started at the third lowest point, may have
+        # been the side's alone (or too few points).  A flat plate's bottom
+        # seen by one scan has no side above it: it is fitted as a surface.
+        thin = ((nn < o["sparse_pts"]) | ~np.isfinite(a)) & (sup >= 1) & side
         if thin.any():
             qt = q_idx[thin]
             at, set_, nt, rt = _road.local_fit(ov["sh"][qt], ov["v"][qt], P_s, P_v, P_h, rs, rv, sig,
@@ -556,7 +567,7 @@ class Analyser:
         # by one or two beams): the fit is as uncertain as their spread
         few = nn < o["sparse_pts"]
         se = np.where(few, np.hypot(se, np.nan_to_num(rms)), se)
-        return a, se, nn, rms, tree
+        return a, se, nn, rms, tree, thin
 
     def _measure(self, sid, st, ov, lm, sc_sensor, sc_s):
         s0, s1 = st["start_chainage_m"], st["end_chainage_m"]
@@ -626,19 +637,19 @@ class Analyser:
             # candidates: lowest raw clearances (the minimum must be among them)
             nc = min(o["n_candidates"], ck.size)
             ck = ck[np.argpartition(ov["hq"][ck], nc - 1)[:nc]]
-            a, se, nn, rms, tree = self._fit_sensor(k, pk, ck, ov)
+            a, se, nn, rms, tree, thin = self._fit_sensor(k, pk, ck, ov)
             fits[k] = (pk, tree)
             good = np.isfinite(a)
             if not good.any():
                 continue
-            ck, a, se, nn, rms = ck[good], a[good], se[good], nn[good], rms[good]
-            results.append((k, role, ck, a, se, nn, rms))
+            ck, a, se, nn, thin = ck[good], a[good], se[good], nn[good], thin[good]
+            results.append((k, role, ck, a, se, nn, thin))
         if not results:
             return None
         # the detail scanner wins where it sees the underside
         det_k = [r[0] for r in results if r[1] == "detail"]
         rows = []
-        for k, role, ck, a, se, nn, _rms in results:
+        for k, role, ck, a, se, _nn, thin in results:
             keep = np.ones(ck.size, bool)
             if role != "detail" and det_k:
                 for dk in det_k:
@@ -648,11 +659,11 @@ class Analyser:
                     cnt = tree.query_ball_point(np.c_[ov["sh"][ck] / rs, ov["v"][ck] / rv], r=1.0,
                                                 return_length=True)
                     keep &= cnt < o["min_fit_pts"]
-            rows.append((k, role, ck[keep], a[keep], se[keep], nn[keep], ck, a, se, nn))
+            rows.append((k, role, ck[keep], ck, a, se, thin))
         # road under the candidates, clearances
         best = None
         per_sensor = {}
-        for k, role, ck, _a, _se, _nn, ck_all, a_all, se_all, nn_all in rows:
+        for k, role, ck, ck_all, a_all, se_all, thin_all in rows:
             hr, hse, gap = self.road_at(ov["sh"][ck_all], ov["v"][ck_all])
             clr_all = a_all - hr
             unc_all = self._unc(role, se_all, hse, gap, ov["v"][ck_all] - self._sensor_v(k))
@@ -661,15 +672,18 @@ class Analyser:
             if keep.any():
                 j = np.flatnonzero(keep)[np.argmin(clr_all[keep])]
                 if best is None or clr_all[j] < best[1]:
-                    best = (k, clr_all[j], unc_all[j], ck_all[j], gap[j], nn_all[j])
+                    best = (k, clr_all[j], unc_all[j], ck_all[j], gap[j], thin_all[j])
         if best is None:
             return None
-        k, clr, unc, i, gap, nn_best = best
+        k, clr, unc, i, gap, thin_best = best
         name = self.sensors[k]
         # the winner was picked as the lowest of many fits: its own noise is
         # part of why it won.  Refit there over a wider neighbourhood (more
         # independent points dilute the selected noise); keep the lower
-        # window so a higher surface nearby still does not count
+        # window so a higher surface nearby still does not count.  Also where
+        # its fit had few points (a flat plate's bottom seen by one scan: the
+        # lowest of many few-point fits is the most biased), but not at the
+        # bottom of a thin object (the wider window holds its side)
         role = self.roles[name]
         pk, tree = fits[k]
         grow = o["refit_grow"]
@@ -680,7 +694,7 @@ class Analyser:
                                              min_n=o["min_fit_pts"])
         if nn2[0] < o["sparse_pts"]:
             se2 = np.hypot(se2, np.nan_to_num(rms2))
-        if np.isfinite(a2[0]) and nn_best >= o["sparse_pts"]:
+        if np.isfinite(a2[0]) and not thin_best:
             hr1, hse1, gap1 = self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])
             clr_refit = float(a2[0] - hr1[0])
             # the wide window found another (higher) surface: the low spot is
