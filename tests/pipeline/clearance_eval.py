@@ -377,7 +377,7 @@ def scene_of(session_dir) -> str:
 
 SUMMARY_COLS = ("scene", "sess", "struct", "invent", "kind_ok", "lanes", "le15mm", "max_err", "rms",
                 "bias", "max_z", "in_3sig", "ch_1m", "ch2_1m", "ch_pt_1m", "max_doff", "bnd_0.2",
-                "max_dbnd", "n_lanes_ok")
+                "max_dbnd", "n_lanes_ok", "extra_ln")
 
 
 def summarize(evals) -> str:
@@ -400,7 +400,8 @@ def summarize(evals) -> str:
     of the minimum's offset from the left border (m; ambiguous where the
     underside is level across the lane); fraction of cross-sections whose
     lane boundaries are all within 0.2 m, their max error (m); fraction of
-    cross-sections with the right number of lanes (an invented lane fails).
+    cross-sections with the right number of lanes (an invented lane fails);
+    lanes reported under structures that the truth does not have.
     """
     by = {}
     for scene, rows, le in evals:
@@ -431,6 +432,7 @@ def summarize(evals) -> str:
         bnd = [x["within_0_2"] for x in les if "within_0_2" in x]
         mb = [x["max_err"] for x in les if x.get("max_err") is not None]
         nl = [x["right_count"] for x in les if "right_count" in x]
+        extra = sum(len(r.get("extra_lanes") or []) for r in st.values())
         def f(a, k):
             return f"{k(a):.3f}" if len(a) else "-"
 
@@ -441,22 +443,26 @@ def summarize(evals) -> str:
                 f"{1000 * e.mean():+.1f}" if e.size else "-",
                 f"{np.abs(z).max():.2f}" if z.size else "-",
                 f(z, lambda a: np.mean(np.abs(a) <= 3)), f(ch, np.mean), f(ch2, np.mean), f(chp, np.mean),
-                f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min)]
+                f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min), str(extra)]
         return vals
 
     table = [list(SUMMARY_COLS)] + [line(k, d) for k, d in by.items()]
     w = [max(len(r[i]) for r in table) for i in range(len(SUMMARY_COLS))]
     out = [" ".join(c.rjust(w[i]) for i, c in enumerate(r)) for r in table]
-    note = ("units: max_err, rms, bias mm (measured - minimum over the scanned points); max_z = max "
-            "|err|/uncertainty_m; in_3sig = fraction |err| <= 3 uncertainty_m; ch_1m = fraction of "
-            "lane minima whose chainage lies within 1 m of a place tied with the true minimum (a "
-            "cross-section whose true clearance over the lane is within 5 mm of it, or a scanned "
-            "point within 2 mm), ch2_1m the same with 2 mm, ch_pt_1m against the single lowest "
-            "scanned point only; max_doff "
-            "m = max |offset error| of the minimum; bnd_0.2 = min over sessions of the fraction of "
-            "cross-sections with every lane boundary within 0.2 m, max_dbnd m their max error; "
-            "n_lanes_ok = min fraction of cross-sections with the true number of lanes")
-    return "\n".join(out) + "\n" + note + "\n"
+    note = [
+        "max_err, rms, bias: mm, measured - minimum over the scanned points (noise free); le15mm: lanes",
+        "  with |err| <= 15 mm; max_z: max |err|/uncertainty_m; in_3sig: fraction |err| <= 3 uncertainty_m",
+        "ch_1m: fraction of lane minima whose chainage lies within 1 m of a place tied with the true",
+        "  minimum (a cross-section whose true clearance over the lane is within 5 mm of it, or a",
+        "  scanned point within 2 mm); ch2_1m the same with 2 mm; ch_pt_1m: within 1 m of the single",
+        "  lowest scanned point",
+        "max_doff: m, max |offset error| of the minimum (ambiguous where the underside is level across)",
+        "bnd_0.2: min over sessions of the fraction of cross-sections with every lane boundary within",
+        "  0.2 m; max_dbnd: m, their max error; n_lanes_ok: min fraction of cross-sections with the",
+        "  true number of lanes; extra_ln: lanes reported under a structure that the truth lacks",
+        "struct: true structures found; invent: found structures overlapping no true one",
+    ]
+    return "\n".join(out + note) + "\n"
 
 
 def evaluate_sessions(paths, summary=False, out=None):  # pragma: no cover - needs the simulator

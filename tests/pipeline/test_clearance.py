@@ -106,6 +106,24 @@ def test_thin_pole_seen_by_one_scan_is_not_biased_high():
     assert np.mean(errs) < 0.002, errs
 
 
+def test_flat_plate_seen_by_one_scan_is_fitted_as_a_surface():
+    # a sign plate 0.1 m thick along the road, 2.8 m across lane 2: one
+    # profile scan sees its bottom as a level line of points.  Each small fit
+    # has few points; the lowest of them must not be taken as it is (biased
+    # low), and the plate's end (a side climbing) stays a thin object
+    errs = []
+    for seed in range(3):
+        sc = Scene(poles=((55.5, 55.6, -1.0, -3.8, 4.38),), lane_change=(70, 110, -3.5),
+                   length_m=150, seed=seed)
+        res, truth, _ = _run(sc)
+        t2 = truth["lanes"][1]
+        assert 55.45 < t2["x"] < 55.65
+        got = _check_against_truth(res, truth)[2]
+        assert abs(got["chainage_m"] - t2["x"]) < 1.0
+        errs.append(got["clearance_m"] - t2["clearance_m"])
+    assert abs(np.mean(errs)) < 0.004, errs
+
+
 def test_chunked_equals_unchunked():
     sc = Scene(lane_change=(70, 110, -3.5), length_m=150)
     a, _, _ = _run(sc)
