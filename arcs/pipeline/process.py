@@ -1,21 +1,30 @@
-"""The ``arcs process`` orchestrator (issue 4 item 6, issue 7 item 1).
+"""The ``arcs process`` orchestrator (issue 4 item 6, issue 7 items 1-2).
 
 Built for long surveys (hours, billions of beams):
 
 1. *Global small passes*: per-scan times of every scanner without their
-   beams (``read_sick_index``), the whole IMU and CAN streams (a few MB per
-   hour).  From them: clock fits, attitude, odometry, the trajectory.
-2. *Streaming*: every scanner is decoded chunk by chunk (``iter_sick``)
-   and cut into common time windows of ``chunk_seconds``.  For each window
-   each scanner's scans get the mixed-pixel mask (H5's hook, fed with
-   ``overlap_scans`` extra scans on both sides so that a filter with context
-   sees the same neighbours whatever the chunking), are georeferenced, go
-   to the clearance analyser (H6's streaming hook) and are appended to the
-   outputs.  Memory is bounded by one window plus one reader chunk.
+   beams (``read_sick_index``; the profile scanner's pass also hands its
+   beams to the pitch-against-the-road estimate), the whole IMU and CAN
+   streams (a few MB per hour).  From them: clock fits, attitude, odometry,
+   the trajectory.
+2. *Streaming*: every scanner is decoded chunk by chunk (``iter_sick``,
+   reusing the index pass's CRC verdicts) and cut into common time windows
+   of ``chunk_seconds``.  For each window each scanner's scans get the
+   mixed-pixel mask (H5's hook), are georeferenced, go to the clearance
+   analyser (H6's streaming hook) and are appended to the outputs.  Memory
+   is bounded by one window plus one reader chunk.
+
+Scans without an echo (a detail scanner sees nothing in most of its scans
+outside structures) are left out from the reader on: the mixed-pixel filter
+works on each scan alone (``mixed.SCAN_CONTEXT == 0``), and the analyser gets
+every scan's beam-0 time and sensor origin separately (``scans=``).  A
+filter that declares scan context instead gets ``overlap_scans`` extra scans
+on both sides, so that it sees the same neighbours whatever the chunking.
 
 Everything a scan's result depends on is global (clock fit, trajectory) or
-inside the overlap, so processing in small chunks gives the same numbers as
-one chunk (tests/pipeline/test_process.py checks it).
+inside the scan (or the overlap), so processing in small chunks gives the
+same numbers as one chunk, and skipping the empty scans the same as not
+skipping them (tests/pipeline/test_process.py checks both).
 """
 
 from __future__ import annotations
