@@ -157,16 +157,106 @@ def _walk_nb(buf, bstart, at_eof, pos, limit, offs, lens, ts, crcs):  # pragma: 
             return k, pos, _LIMIT, 0, 0
 
 
+def _crc_tables() -> np.ndarray:
+    """Slicing-by-8 tables of the CRC-32 that zlib.crc32 computes."""
+    t = np.zeros((8, 256), np.uint32)
+    c = np.arange(256, dtype=np.uint32)
+    for _ in range(8):
+        c = np.where(c & 1, (c >> 1) ^ np.uint32(0xEDB88320), c >> 1).astype(np.uint32)
+    t[0] = c
+    for k in range(1, 8):
+        t[k] = (t[k - 1] >> 8) ^ t[0][t[k - 1] & 0xFF]
+    return t
+
+
+_CRC_T = _crc_tables()
+# below this mean payload size a run's CRCs and payloads are handled by the
+# compiled loops below: zlib's per-call overhead and one memoryview per
+# record cost more than the bytes (an IMU sends ~100-byte records)
+_SMALL_RECORD = 512
+
+
+@numba.njit(cache=True, nogil=True)
+def _crc_nb(buf, rel, lens, T, out):  # pragma: no cover - compiled
+    """out[i] = zlib.crc32(buf[rel[i]:rel[i] + lens[i]]), slicing by 8."""
+    for r in range(rel.shape[0]):
+        c = np.uint32(0xFFFFFFFF)
+        p = rel[r]
+        e = p + lens[r]
+        while p + 8 <= e:
+            lo = c ^ (np.uint32(buf[p]) | (np.uint32(buf[p + 1]) << 8) |
+                      (np.uint32(buf[p + 2]) << 16) | (np.uint32(buf[p + 3]) << 24))
+            c = (T[7, lo & 0xFF] ^ T[6, (lo >> 8) & 0xFF] ^ T[5, (lo >> 16) & 0xFF] ^ T[4, lo >> 24] ^
+                 T[3, buf[p + 4]] ^ T[2, buf[p + 5]] ^ T[1, buf[p + 6]] ^ T[0, buf[p + 7]])
+            p += 8
+        while p < e:
+            c = T[0, (c ^ buf[p]) & 0xFF] ^ (c >> 8)
+            p += 1
+        out[r] = np.int64(c ^ np.uint32(0xFFFFFFFF))
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_nb(buf, rel, lens, out):  # pragma: no cover - compiled
+    o = 0
+    for r in range(rel.shape[0]):
+        n = lens[r]
+        out[o:o + n] = buf[rel[r]:rel[r] + n]
+        o += n
+
+
+class _Raw:
+    """Payloads still in the read window: ``buf[rel[i]:rel[i] + lens[i]]``."""
+
+    __slots__ = ("buf", "rel", "lens")
+
+    def __init__(self, buf, rel, lens):
+        self.buf, self.rel, self.lens = buf, rel, lens
+
+    def tobytes(self) -> bytes:
+        out = bytearray(int(self.lens.sum()))
+        _gather_nb(self.buf, self.rel, self.lens, np.frombuffer(out, np.uint8))
+        return bytes(out)
+
+
+def _joined(items: list) -> bytes:
+    """The payloads of one part (memoryviews or bytes, or one _Raw) as bytes."""
+    if len(items) == 1 and isinstance(items[0], _Raw):
+        return items[0].tobytes()
+    return b"".join(items)
+
+
 @dataclass
 class _Run:
     """Consecutive records walked in one window of the file."""
 
-    views: list            # memoryview of each payload in the window
+    views: list | None     # memoryview of each payload in the window (None: small records,
+                           # see payloads())
     lens: np.ndarray       # payload lengths
     t_ns: np.ndarray
     offs: np.ndarray       # file offset of each record header
     good: np.ndarray       # bool: CRC passed
     after_gap: np.ndarray  # bool: records were skipped just before this one
+    buf: np.ndarray | None = None   # the window, and each payload's offset in it
+    rel: np.ndarray | None = None
+
+    def payloads(self) -> list:
+        """A memoryview of each payload."""
+        if self.views is None:
+            self.views = _views(self.buf, self.rel, self.lens)
+        return self.views
+
+
+def _views(buf, rel, lens) -> list:
+    mv = memoryview(buf)
+    # memoryviews are tracked by the cyclic GC: creating many triggers
+    # collections that walk all of them (quadratic); they hold no cycles
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        return [mv[a:b] for a, b in zip(rel.tolist(), (rel + lens).tolist(), strict=True)]
+    finally:
+        if gc_was:
+            gc.enable()
 
 
 class RecReader:
@@ -365,20 +455,16 @@ class RecReader:
         """CRC-check a walked run and apply the contract to failures."""
         st = self.stats
         rel = offs - (bstart - _REC_HEAD.size)
-        mv = memoryview(buf)
-        # memoryviews are tracked by the cyclic GC: creating many triggers
-        # collections that walk all of them (quadratic); they hold no cycles
-        gc_was = gc.isenabled()
-        gc.disable()
-        try:
-            views = [mv[a:b] for a, b in zip(rel.tolist(), (rel + lens).tolist(), strict=True)]
-        finally:
-            if gc_was:
-                gc.enable()
+        small = int(lens.sum()) < _SMALL_RECORD * lens.size
+        views = None if small else _views(buf, rel, lens)
         memo = self._memo
         if memo is not None and offs[-1] < memo.checked_to:
             # an earlier pass checked these records: its verdicts, not the CRCs again
             bad = np.isin(offs, memo.failures)
+        elif small:
+            got = np.empty(lens.size, np.int64)
+            _crc_nb(buf, rel, lens, _CRC_T, got)
+            bad = got != crcs
         else:
             bad = np.fromiter(map(zlib.crc32, views), np.int64, len(views)) != crcs
         k = offs.size
@@ -399,7 +485,8 @@ class RecReader:
                         self._pos, self._need, self._stop = best, _REC_HEAD.size, None
                         break
             bad = bad[:k]
-            offs, lens, ts, rel, views = offs[:k], lens[:k], ts[:k], rel[:k], views[:k]
+            offs, lens, ts, rel = offs[:k], lens[:k], ts[:k], rel[:k]
+            views = None if views is None else views[:k]
         self._walked_to = max(self._walked_to, int(offs[k - 1]) + 1)
         good = ~bad
         after_gap = np.empty(k, bool)
@@ -410,7 +497,7 @@ class RecReader:
             self._last_t = int(ts[good][-1])
         st.records += int(good.sum())
         st.payload_bytes += int(lens[good].sum())
-        return _Run(views, lens, ts, offs, good, after_gap)
+        return _Run(views, lens, ts, offs, good, after_gap, buf, rel)
 
     def _handle_stop(self) -> None:
         status, off, n, t_hdr = self._stop
@@ -515,7 +602,7 @@ class RecReader:
     def __iter__(self) -> Iterator[Record]:
         self._rewind()
         while (run := self._run()) is not None:
-            for v, t, off, ok, gap in zip(run.views, run.t_ns.tolist(), run.offs.tolist(),
+            for v, t, off, ok, gap in zip(run.payloads(), run.t_ns.tolist(), run.offs.tolist(),
                                           run.good.tolist(), run.after_gap.tolist(), strict=True):
                 if ok:
                     yield Record(t, bytes(v), off, gap)
@@ -547,7 +634,7 @@ class RecReader:
                 # the window is reused by the next run: copy these out now
                 v, e, t, g = parts[-1]
                 if not isinstance(v[0], bytes):
-                    parts[-1] = ([b"".join(v)], e, t, g)
+                    parts[-1] = ([_joined(v)], e, t, g)
         if not parts:
             return None
         blk = _finish(parts)
@@ -615,10 +702,12 @@ def _collect(run: _Run, opos: int, parts: list) -> int:
     ends, times and gaps as offsets from ``opos``; return the bytes added."""
     g = run.good
     if g.all():
-        views, lens, after_gap, t_ns = run.views, run.lens, run.after_gap, run.t_ns
+        lens, after_gap, t_ns = run.lens, run.after_gap, run.t_ns
+        views = [_Raw(run.buf, run.rel, lens)] if run.views is None else run.views
     else:
-        views = list(compress(run.views, g.tolist()))
         lens, after_gap, t_ns = run.lens[g], run.after_gap[g], run.t_ns[g]
+        views = [_Raw(run.buf, run.rel[g], lens)] if run.views is None else \
+            list(compress(run.views, g.tolist()))
     if not lens.size:
         return 0
     e = opos + np.cumsum(lens)
@@ -628,9 +717,9 @@ def _collect(run: _Run, opos: int, parts: list) -> int:
 
 def _finish(parts: list) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray]:
     if len(parts) == 1:
-        data = b"".join(parts[0][0])
+        data = _joined(parts[0][0])
     else:
-        data = b"".join([v for p in parts for v in p[0]])
+        data = b"".join([v.tobytes() if isinstance(v, _Raw) else v for p in parts for v in p[0]])
     return (data, _cat([p[1] for p in parts]), _cat([p[2] for p in parts]),
             _cat([p[3] for p in parts]))
 
