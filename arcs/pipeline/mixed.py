@@ -508,14 +508,12 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
     n_beams = r.shape[1]
     npid = 0
     for b in range(n_beams):
-        if seg[s, b] + 1 > npid:
-            npid = seg[s, b] + 1
-    for p in range(npid):
-        cnt[p] = 0
-        rsum[p] = 0.0
-    for b in range(n_beams):
         p = seg[s, b]
         if p >= 0:
+            while npid <= p:            # a process met for the first time
+                cnt[npid] = 0
+                rsum[npid] = 0.0
+                npid += 1
             if cnt[p] == 0:
                 rfirst[p] = r[s, b]
             rlast[p] = r[s, b]
@@ -536,14 +534,15 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
                 lateral = rm * (n - 1) * st
                 sh = lateral < tan_veil * abs(rlast[p] - rfirst[p])
         cnt[p] = 1 if sh else 0
-    for b in range(n_beams):
-        p = seg[s, b]
-        short[s, b] = p >= 0 and cnt[p] == 1
     last = -1
     for b in range(n_beams):
+        p = seg[s, b]
+        sh = p >= 0 and cnt[p] == 1
+        short[s, b] = sh
         left[b] = last
-        if seg[s, b] >= 0 and not short[s, b]:
+        if p >= 0 and not sh:
             last = b
+        plateau[b] = False
     last = -1
     for b in range(n_beams - 1, -1, -1):
         right[b] = last
@@ -553,8 +552,6 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
     # within plateau_rel in reflectivity are a small real surface (a lamp,
     # a sign edge): a mixture's range and intensity change with the
     # footprint fraction from beam to beam, it cannot hold both constant
-    for b in range(n_beams):
-        plateau[b] = False
     if plateau_rel > 0.0:
         for b in range(n_beams - 2):
             if not (short[s, b] and short[s, b + 1] and short[s, b + 2]):
