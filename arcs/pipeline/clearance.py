@@ -82,7 +82,7 @@ DEFAULTS = dict(
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
     posted_match_m=150.0,
     road_near_m=15.0,         # road points kept this close (along) to overhead points
-    overhead_budget_mb=256.0,  # overhead points held in memory; past it they wait on disk
+    overhead_budget_mb=64.0,   # overhead points held in memory; past it they wait on disk
     scratch_dir=None,          # where they wait (default: the system's temporary folder)
 )
 
@@ -200,6 +200,16 @@ def _blind_edges(road, v, o_v, o_h):
         lo[r] = a if a > -np.inf else o_v[r] - o_h[r]
         hi[r] = b if b < np.inf else o_v[r] + o_h[r]
     return lo, hi
+
+
+def _near_any(x, centres_sorted, reach):
+    """Mask of the values ``x`` within ``reach`` of any of the sorted ``centres``."""
+    if centres_sorted.size == 0:
+        return np.zeros(np.shape(x), bool)
+    i = np.searchsorted(centres_sorted, x)
+    lo = centres_sorted[np.maximum(i - 1, 0)]
+    hi = centres_sorted[np.minimum(i, centres_sorted.size - 1)]
+    return (np.abs(x - lo) <= reach) | (np.abs(x - hi) <= reach)
 
 
 def _set_flat(arr, flat_idx, value) -> None:
@@ -665,6 +675,7 @@ class Analyser:
 
     def _finish(self) -> Analysis:
         o = self.o
+        self._scratch = None        # add_chunk's buffers
         an = Analysis()
         xs = {k: self.xs.get(k) for k in ("t", "sh", "s", "v_org", "h_org", "left", "right",
                                            "blind_lo", "blind_hi")}
@@ -723,9 +734,10 @@ class Analyser:
         float64 arrays _measure reads, with their lane."""
         a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
         ov = {"sh": np.asarray(a["sh"], float), "v": a["v"].astype(float), "h": a["h"].astype(float),
-              "hq": a["hq"].astype(float), "sensor": a["sensor"].astype(int)}
+              "hq": a["hq"].astype(float), "sensor": a["sensor"]}
         ov["s"] = ov["sh"] + a["ds"]
-        ov["lane"], ov["left_v"] = lm.lane_of(ov["sh"], ov["v"])
+        lane, ov["left_v"] = lm.lane_of(ov["sh"], ov["v"])
+        ov["lane"] = lane.astype(np.int16)
         return ov
 
     def _road_near(self, s0, s1, margin_m: float = 10.0):
@@ -971,6 +983,7 @@ class Analyser:
             return None
         results = []
         fits = {}
+        picks = []
         for k, name in enumerate(self.sensors):
             role = self.roles[name]
             pk = np.flatnonzero(ins & (ov["sensor"] == k))
@@ -980,7 +993,19 @@ class Analyser:
             # candidates: lowest raw clearances (the minimum must be among them)
             nc = min(o["n_candidates"], ck.size)
             ck = ck[np.argpartition(ov["hq"][ck], nc - 1)[:nc]]
-            a, se, nn, rms, tree, thin = self._fit_sensor(k, pk, ck, ov)
+            picks.append((k, role, pk, ck))
+        # every query into a sensor's neighbour index (its own fits, the
+        # detail scanner's look at the profile candidates) lies within a fit
+        # radius along the drive of some candidate of this lane: the index
+        # holds only the points there (a tunnel's millions need not be sorted
+        # for a few hundred queries); the fits see the same neighbours
+        reach = 1.01 * max((max(_opt(o, "fit_rad_s", r),
+                                o["support_m"] * np.hypot(1.0, _opt(o, "fit_rad_s", r) / _opt(o, "fit_rad_v", r)))
+                            for _k, r, _p, _c in picks), default=0.0)
+        c_sh = np.sort(np.concatenate([ov["sh"][c] for _k, _r, _p, c in picks])) if picks else np.zeros(0)
+        for k, role, pk, ck in picks:
+            pk_fit = pk[_near_any(ov["sh"][pk], c_sh, reach)]
+            a, se, nn, rms, tree, thin = self._fit_sensor(k, pk_fit, ck, ov)
             fits[k] = (pk, tree)
             good = np.isfinite(a)
             if not good.any():

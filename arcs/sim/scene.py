@@ -240,7 +240,7 @@ def parse_scene(doc: dict, where: str = "scene") -> dict:
     r["grade_pct"] = _knots(f"{where}: road.grade_pct", r["grade_pct"])
     r["radius_m"] = _knots(f"{where}: road.radius_m", r["radius_m"])
     r["crossfall_pct"] = _knots(f"{where}: road.crossfall_pct", r["crossfall_pct"])
-    _num(f"{where}: road.length_m", r["length_m"], 10.0, 50000.0)
+    _num(f"{where}: road.length_m", r["length_m"], 10.0, 200000.0)
     for mat in (r["paint"], r["surface"], r["verge"]):
         if mat not in mats:
             raise _fail(f"{where}: road", f"unknown material {mat!r}")
