@@ -34,7 +34,6 @@ was scanned and showed no paint, and never along the vehicle's own path
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
 from dataclasses import dataclass, field
@@ -47,7 +46,7 @@ from arcs.errors import ConfigError
 from arcs.pipeline import lanes as _lanes
 from arcs.pipeline import road as _road
 from arcs.pipeline import structures as _structures
-from arcs.pipeline.neighbours import SweepIndex
+from arcs.pipeline.neighbours import AlongIndex, SweepIndex
 from arcs.pipeline.types import CLS_MARKING, CLS_OVERHEAD, SensorCloud, Trajectory
 
 __all__ = ["Analyser", "Analysis", "write_details", "DEFAULTS"]
@@ -200,16 +199,6 @@ def _blind_edges(road, v, o_v, o_h):
         lo[r] = a if a > -np.inf else o_v[r] - o_h[r]
         hi[r] = b if b < np.inf else o_v[r] + o_h[r]
     return lo, hi
-
-
-def _near_any(x, centres_sorted, reach):
-    """Mask of the values ``x`` within ``reach`` of any of the sorted ``centres``."""
-    if centres_sorted.size == 0:
-        return np.zeros(np.shape(x), bool)
-    i = np.searchsorted(centres_sorted, x)
-    lo = centres_sorted[np.maximum(i - 1, 0)]
-    hi = centres_sorted[np.minimum(i, centres_sorted.size - 1)]
-    return (np.abs(x - lo) <= reach) | (np.abs(x - hi) <= reach)
 
 
 def _set_flat(arr, flat_idx, value) -> None:
@@ -856,6 +845,25 @@ class Analyser:
             seg = np.where(seg >= 1, seg - 1, seg + 1)
         return out, se
 
+    def _reach(self) -> float:
+        """How far along the drive a query into a neighbour index can reach
+        from its candidate: the widest fit neighbourhood, or the support
+        ball seen through a fit's scaled 2D index."""
+        o = self.o
+        roles = set(self.roles.values()) or {"profile"}
+        return 1.01 * max(max(_opt(o, "fit_rad_s", r),
+                              o["support_m"] * np.hypot(1.0, _opt(o, "fit_rad_s", r) / _opt(o, "fit_rad_v", r)))
+                          for r in roles)
+
+    def _sensor_points(self, k, ins, ov):
+        """Sensor k's points of this structure and an AlongIndex over their
+        chainage (once per structure: shared by its lanes)."""
+        key = ("along", k)
+        if key not in self._trees:
+            pk = np.flatnonzero(ins & (ov["sensor"] == k))
+            self._trees[key] = (pk, AlongIndex(ov["sh"][pk], self._reach()))
+        return self._trees[key]
+
     def _fit_sensor(self, k, pts_idx, q_idx, ov):
         """Underside fits of sensor k's points at candidate points: (a, se,
         nn, rms, tree, thin); ``thin``: fitted as the bottom of a thin object
@@ -879,20 +887,19 @@ class Analyser:
         # inside its ellipse of radius support_m * |(1/rs, 1/rv)|.)
         r_sup = o["support_m"]
         q_s, q_v, q_h = ov["sh"][q_idx], ov["v"][q_idx], ov["h"][q_idx]
-        lists = tree.query_ball_point(np.c_[q_s / rs, q_v / rv],
-                                      r=r_sup * np.hypot(1 / rs, 1 / rv) * (1 + 1e-9))
-        counts = np.fromiter(map(len, lists), int, count=len(lists))
-        nb = np.fromiter(itertools.chain.from_iterable(lists), int, count=int(counts.sum()))
-        qi = np.repeat(np.arange(len(lists)), counts)
+        counts, nb = tree.query_csr(np.c_[q_s / rs, q_v / rv],
+                                    r_sup * np.hypot(1 / rs, 1 / rv) * (1 + 1e-9))
+        n_q = counts.size
+        qi = np.repeat(np.arange(n_q), counts)
         d2 = (P_s[nb] - q_s[qi]) ** 2 + (P_v[nb] - q_v[qi]) ** 2 + (P_h[nb] - q_h[qi]) ** 2
-        sup = np.bincount(qi[d2 <= r_sup * r_sup], minlength=len(lists)) - 1
+        sup = np.bincount(qi[d2 <= r_sup * r_sup], minlength=n_q) - 1
         # a side climbing from the point: beams of the same scan straight
         # above it (within support_m across), higher than the noise spread
         # (two of them: one is a noise pair now and then)
         dh = P_h[nb] - q_h[qi]
         up = (np.abs(P_s[nb] - q_s[qi]) <= o["same_scan_m"]) & (np.abs(P_v[nb] - q_v[qi]) <= r_sup) & \
             (dh > 2.0 * sig) & (dh <= o["side_max_m"])
-        side = np.bincount(qi[up], minlength=len(lists)) >= 2
+        side = np.bincount(qi[up], minlength=n_q) >= 2
         supported = sup >= 2
         start = np.where(supported, ov["h"][q_idx] + sig, np.nan)
         a, se, nn, rms = _road.local_fit(ov["sh"][q_idx], ov["v"][q_idx], P_s, P_v, P_h, rs, rv, sig,
@@ -986,25 +993,22 @@ class Analyser:
         picks = []
         for k, name in enumerate(self.sensors):
             role = self.roles[name]
-            pk = np.flatnonzero(ins & (ov["sensor"] == k))
+            pk, along = self._sensor_points(k, ins, ov)
             ck = np.flatnonzero(sel & (ov["sensor"] == k))
             if ck.size == 0:
                 continue
             # candidates: lowest raw clearances (the minimum must be among them)
             nc = min(o["n_candidates"], ck.size)
             ck = ck[np.argpartition(ov["hq"][ck], nc - 1)[:nc]]
-            picks.append((k, role, pk, ck))
+            picks.append((k, role, pk, ck, along))
         # every query into a sensor's neighbour index (its own fits, the
         # detail scanner's look at the profile candidates) lies within a fit
         # radius along the drive of some candidate of this lane: the index
         # holds only the points there (a tunnel's millions need not be sorted
         # for a few hundred queries); the fits see the same neighbours
-        reach = 1.01 * max((max(_opt(o, "fit_rad_s", r),
-                                o["support_m"] * np.hypot(1.0, _opt(o, "fit_rad_s", r) / _opt(o, "fit_rad_v", r)))
-                            for _k, r, _p, _c in picks), default=0.0)
-        c_sh = np.sort(np.concatenate([ov["sh"][c] for _k, _r, _p, c in picks])) if picks else np.zeros(0)
-        for k, role, pk, ck in picks:
-            pk_fit = pk[_near_any(ov["sh"][pk], c_sh, reach)]
+        c_sh = np.concatenate([ov["sh"][c] for _k, _r, _p, c, _a in picks]) if picks else np.zeros(0)
+        for k, role, pk, ck, along in picks:
+            pk_fit = pk[along.near(c_sh, self._reach())]
             a, se, nn, rms, tree, thin = self._fit_sensor(k, pk_fit, ck, ov)
             fits[k] = (pk, tree)
             good = np.isfinite(a)

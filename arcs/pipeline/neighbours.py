@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["SweepIndex"]
+__all__ = ["SweepIndex", "AlongIndex"]
 
 
 @njit(cache=True)
@@ -139,3 +139,74 @@ class SweepIndex:
         if return_length:
             return counts
         return np.split(idx, np.cumsum(counts)[:-1]) if counts.size else []
+
+
+@njit(cache=True)
+def _near_buckets(starts, b0, width, order, xs, centres, reach, out):
+    """Indices (into the original points) of the points within ``reach``
+    of any of the sorted ``centres``; returns their count."""
+    nb = starts.size - 1
+    n = 0
+    last = -1                      # last bucket already taken (centres are sorted)
+    for c in centres:
+        k0 = int(max(np.floor((c - reach) / width) - b0, 0.0))
+        k1 = int(min(np.floor((c + reach) / width) - b0, nb - 1.0))
+        k0 = max(k0, last + 1)
+        for k in range(k0, k1 + 1):
+            for j in range(starts[k], starts[k + 1]):
+                out[n] = j
+                n += 1
+        if k1 > last:
+            last = k1
+    # exact test on the bucketed candidates
+    m = 0
+    for t in range(n):
+        j = out[t]
+        x = xs[j]
+        # nearest centre: centres sorted, x not sorted; binary search
+        lo = 0
+        hi = centres.size
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if centres[mid] < x:
+                lo = mid + 1
+            else:
+                hi = mid
+        ok = False
+        if lo < centres.size and abs(centres[lo] - x) <= reach:
+            ok = True
+        if lo > 0 and abs(centres[lo - 1] - x) <= reach:
+            ok = True
+        if ok:
+            out[m] = order[j]
+            m += 1
+    return m
+
+
+class AlongIndex:
+    """Points bucketed along one coordinate (chainage), for "every point
+    within ``reach`` of any of these places" without a pass over all of
+    them: built once per structure and sensor in O(n), asked once per lane.
+
+    Parameters
+    ----------
+    x : (n,) float64
+    width : float
+        Bucket width (the usual reach).
+    """
+
+    def __init__(self, x, width: float):
+        x = np.ascontiguousarray(x, float)
+        self.n = x.size
+        self.starts, self.order, self.xs, _ys, self.b0, self.width = _bucket_sort(
+            x, np.zeros(x.size), float(width))
+
+    def near(self, centres, reach: float) -> np.ndarray:
+        """Sorted indices of the points within ``reach`` of any centre."""
+        c = np.sort(np.asarray(centres, float).reshape(-1))
+        c = c[np.isfinite(c)]
+        if c.size == 0 or self.n == 0:
+            return np.zeros(0, np.int64)
+        out = np.empty(self.n, np.int64)
+        m = _near_buckets(self.starts, self.b0, self.width, self.order, self.xs, c, float(reach), out)
+        return np.sort(out[:m])

@@ -53,3 +53,17 @@ def test_bucket_widths_and_radii():
     assert sw.starts.size < 2000
     ref = cKDTree(far).query_ball_point(far[:5], r=1.0)
     assert all(list(a) == sorted(b) for a, b in zip(sw.query_ball_point(far[:5], 1.0), ref, strict=True))
+
+
+def test_along_index_near():
+    from arcs.pipeline.neighbours import AlongIndex
+
+    rng = np.random.default_rng(2)
+    x = np.sort(rng.uniform(0, 500, 50000)) + rng.normal(0, 0.2, 50000)
+    centres = np.r_[rng.uniform(0, 500, 40), 250.0, 250.1, np.nan]
+    for width, reach in ((1.0, 1.0), (0.3, 1.0), (2.0, 0.4)):
+        got = AlongIndex(x, width).near(centres, reach)
+        c = centres[np.isfinite(centres)]
+        ref = np.flatnonzero((np.abs(x[:, None] - c[None, :]) <= reach).any(axis=1))
+        assert np.array_equal(got, ref)
+    assert AlongIndex(x, 1.0).near([], 1.0).size == 0
