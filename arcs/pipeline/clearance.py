@@ -86,49 +86,14 @@ DEFAULTS = dict(
 )
 
 
-@njit(cache=True, inline="always")
-def _rq_one(xs_sorted, order, coef, left, right, x, v, i0):
-    """_road_quick at one query, from the previous query's search position
-    ``i0``: (height, left border, right border, i0)."""
-    n = xs_sorted.size
-    # np.searchsorted(xs_sorted, x) (left), walked from the previous
-    # query's (the beams of a scan share their section's neighbourhood)
-    if x != x:
-        i0 = n
-    else:
-        i0 = min(i0, n)
-        while i0 > 0 and xs_sorted[i0 - 1] >= x:
-            i0 -= 1
-        while i0 < n and xs_sorted[i0] < x:
-            i0 += 1
-    i = min(max(i0, 0), n - 1)
-    j = min(max(i - 1, 0), n - 1)
-    k = j if abs(xs_sorted[j] - x) < abs(xs_sorted[i] - x) else i
-    r = order[k]
-    return coef[r, 0] + coef[r, 1] * v + coef[r, 2] * v * v, left[r], right[r], i0
-
-
-@njit(cache=True)
-def _road_quick(xs_sorted, order, coef, left, right, sh_q, v_q):
-    """Road profile of the nearest profile cross-section (by sh) at every
-    query: height c0 + c1 v + c2 v^2, and that section's road borders."""
-    m = sh_q.size
-    hr = np.empty(m)
-    le = np.empty(m)
-    ri = np.empty(m)
-    i0 = 0
-    for q in range(m):
-        hr[q], le[q], ri[q], i0 = _rq_one(xs_sorted, order, coef, left, right, sh_q[q], v_q[q], i0)
-    return hr, le, ri
-
-
 @njit(cache=True)
 def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
-                     xs_sorted, order, coef, left, right, h_min, h_max, margin, iters_h, iters_3d,
+                     coef, left, right, h_min, h_max, margin, iters_h, iters_3d,
                      o_flat, o_core, o_sh, o_ds, o_v, o_h, o_hq):
     """The overhead points of a cloud in one pass over its usable beams:
     path coordinates (PathFrame.project_h), height above the road of the
-    nearest profile section (_road_quick), the overhead test, and for those
+    scan's profile section (``coef``, ``left``, ``right`` per scan), the
+    overhead test, and for those
     of the chunk's core the contract chainage (PathFrame.project); the same
     arithmetic as those, without their per-beam temporaries.
 
@@ -141,7 +106,6 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
     n_core = 0
     j = 0
     j3 = 0
-    i0 = 0
     prev = np.nan
     prev3 = np.nan
     for f in range(nb):
@@ -156,9 +120,8 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
         sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters_h)
         if not np.isfinite(h):
             continue
-        hr, le, rt, i0 = _rq_one(xs_sorted, order, coef, left, right, sh, v, i0)
-        hov = h - hr
-        if not (hov >= h_min and hov <= h_max and v <= le + margin and v >= rt - margin):
+        hov = h - (coef[r, 0] + coef[r, 1] * v + coef[r, 2] * v * v)
+        if not (hov >= h_min and hov <= h_max and v <= left[r] + margin and v >= right[r] - margin):
             continue
         o_flat[n_all] = f
         o_core[n_all] = core[r]
@@ -461,6 +424,7 @@ class Analyser:
         self.keep = {}              # full profile scans with overhead (details)
         self.n_xs = 0
         self.sig_road = []
+        self._last_section = None   # (t, [c0, c1, c2, left, right]) carried to the next chunk
 
     # ------------------------------------------------------------------
     def _sensor_index(self, sid, role):
@@ -546,22 +510,34 @@ class Analyser:
         self.sig_road.append(fit.sigma[core])
 
         # road profile per profile scan, for the quick height above road
-        order = np.argsort(o_sh, kind="stable")
+        # road profile for the quick height above the road: the latest
+        # profile cross-section with a road fit at or before each scan (the
+        # last one of the previous chunk carried over), so that a chunk
+        # boundary cannot change which section a scan sees
         good_fit = np.isfinite(fit.left)
-        if good_fit.any():
-            order = order[good_fit[order]]
-        xs_sh_sorted = np.ascontiguousarray(o_sh[order])
-        coef = np.ascontiguousarray(fit.coef, float)
-        f_left = np.asarray(fit.left, float)
-        f_right = np.asarray(fit.right, float)
+        sec_t = t0[good_fit]
+        sec = np.c_[fit.coef[good_fit], fit.left[good_fit], fit.right[good_fit]]
+        if self._last_section is not None:
+            sec_t = np.r_[self._last_section[0], sec_t]
+            sec = np.vstack([self._last_section[1][None, :], sec])
+        if sec_t.size:
+            self._last_section = (float(sec_t[-1]), sec[-1].copy())
+
+        def section_rows(c):
+            """(coef (S, 3), left (S,), right (S,)) of the section each scan of c uses."""
+            ct0 = c.t[:, 0] if c.t.ndim == 2 else c.t
+            i = np.clip(np.searchsorted(sec_t, ct0, side="right") - 1, 0, sec_t.size - 1)
+            r = sec[i]
+            return np.ascontiguousarray(r[:, :3]), np.ascontiguousarray(r[:, 3]), np.ascontiguousarray(r[:, 4])
 
         # ---- every scanner: overhead points -----------------------------
         self._add_coverage(clouds, t_core, scans)
         for sid, c in clouds.items():
             role = c.role
             k = self._sensor_index(sid, role)
-            if xs_sh_sorted.size == 0:
+            if sec_t.size == 0:
                 continue
+            r_coef, r_left, r_right = section_rows(c)
             ccore = core_of(c)
             m = o["road_margin_m"]
             if c is P:
@@ -569,8 +545,9 @@ class Analyser:
                 if ri.size == 0:
                     continue
                 ok = np.isfinite(ch)
-                hr, le, rt = _road_quick(xs_sh_sorted, order, coef, f_left, f_right,
-                                         np.where(ok, csh, 0.0), np.where(ok, cv, 0.0))
+                cr = r_coef[ri]
+                hr = cr[:, 0] + cr[:, 1] * cv + cr[:, 2] * cv * cv
+                le, rt = r_left[ri], r_right[ri]
                 hov = ch - hr
                 with np.errstate(invalid="ignore"):
                     over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
@@ -602,8 +579,8 @@ class Analyser:
                 xyz = np.ascontiguousarray(c.xyz, float).reshape(-1, 3)
                 n_all, n_rec = _overhead_kernel(
                     fr.s, fr.p, fr.T, fr.Th, fr._sl_p, fr._sl_T, fr._sl_Th, xyz, usable,
-                    c.shape[1], _road._scan_s(fr, c), np.ascontiguousarray(ccore), xs_sh_sorted, order,
-                    coef, f_left, f_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3, 3,
+                    c.shape[1], _road._scan_s(fr, c), np.ascontiguousarray(ccore),
+                    r_coef, r_left, r_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3, 3,
                     b["flat"], b["core"], b["sh"], b["ds"], b["v"], b["h"], b["hq"])
                 _set_flat(c.cls, b["flat"][:n_all], CLS_OVERHEAD)
                 if n_rec:

@@ -19,7 +19,8 @@ def survey():
 def _lanes(res):
     return [(st["kind"], st["start_chainage_m"], st["end_chainage_m"],
              [(ln["lane"], ln["clearance_m"], ln["uncertainty_m"], ln["chainage_m"],
-               ln["offset_from_left_border_m"], ln["sensor"]) for ln in st["lanes"]])
+               ln["offset_from_left_border_m"], ln["sensor"]) for ln in st["lanes"]],
+             st["coverage"])
             for st in res.structures]
 
 
