@@ -27,9 +27,9 @@ never invented: with no separator painted the road is one lane.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
-import pandas as pd
 from numba import njit
 
 __all__ = ["line_candidates", "track_lines", "LaneModel"]
@@ -496,7 +496,7 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         o = c_v[hk] + d[xi]
         # a line's offset on the road may drift slowly (lane widening):
         # running median over its hits
-        oc = pd.Series(o).rolling(31, center=True, min_periods=1).median().to_numpy()
+        oc = rolling_median(o, 31)
         s_hit = sc_sh[xi]
         conf_idx = np.flatnonzero(conf[a:b, t])
         hi_i = a + (conf_idx[-1] if conf_idx.size else xi[-1] - a)
@@ -675,10 +675,9 @@ def _bundle(segs, c_scan, c_v, sc_sh, d0, half_m, iters: int = 4):
     d = d0.copy()
     s = np.maximum.accumulate(np.asarray(sc_sh, float))
     for _ in range(iters):
-        c = pd.Series(v + d[xi]).groupby(gid).median().to_numpy()
-        r = pd.Series(c[gid] - v).groupby(xi).median()
-        have = r.index.to_numpy()
-        d = np.interp(s, s[have], r.to_numpy())
+        _, c = group_median(v + d[xi], gid)      # gid are 0 .. len(segs) - 1, all present
+        have, r = group_median(c[gid] - v, xi)
+        d = np.interp(s, s[have], r)
     return _smooth_along(s, d, half_m)
 
 
@@ -703,12 +702,41 @@ def _smooth_along(sc_sh, vals, half_m):
 
 def _smooth_edges(x, k: int = 25):
     """Running median of a road edge over neighbouring cross-sections."""
-    import pandas as pd
+    return rolling_median(x, k)
 
+
+def rolling_median(x, k: int):
+    """Centred running median over ``k`` (odd) neighbours, NaN ignored, NaN
+    where a window holds none (pandas' ``rolling(k, center=True,
+    min_periods=1).median()``), without pandas (its import alone costs a
+    quarter of a second of start-up)."""
     x = np.asarray(x, float)
     if x.size == 0:
-        return x
-    return pd.Series(x).rolling(k, center=True, min_periods=1).median().to_numpy()
+        return x.copy()
+    h = k // 2
+    w = np.lib.stride_tricks.sliding_window_view(np.pad(x, (h, k - 1 - h), constant_values=np.nan), k)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(w, axis=1)
+
+
+def group_median(vals, keys):
+    """Median of ``vals`` per distinct key, NaN ignored (NaN for a key with
+    none): (sorted distinct keys, medians), as pandas' groupby().median()."""
+    vals = np.asarray(vals, float)
+    keys = np.asarray(keys)
+    if vals.size == 0:
+        return keys[:0], vals[:0]
+    o = np.lexsort((vals, keys))            # by key, values ascending, NaN last
+    k_s, v_s = keys[o], vals[o]
+    first = np.flatnonzero(np.r_[True, k_s[1:] != k_s[:-1]])
+    n_ok = np.add.reduceat(np.isfinite(v_s).astype(np.int64), first)
+    lo = first + np.maximum(n_ok - 1, 0) // 2
+    hi = first + np.maximum(n_ok, 1) // 2
+    med = np.where(n_ok > 0, 0.5 * (v_s[lo] + v_s[hi]), np.nan)
+    # odd counts: lo == hi (the middle value itself, not a sum halved)
+    med = np.where((n_ok % 2) == 1, v_s[lo], med)
+    return k_s[first], med
 
 
 def _nanmax_rows(a):

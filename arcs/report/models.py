@@ -152,7 +152,7 @@ class PlyWriter:
         rec = np.empty(len(xyz), _PLY_DTYPE)
         rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         rec["remission"], rec["class"] = rem, c
-        self._fh.write(rec.tobytes())
+        self._fh.write(memoryview(rec).cast("B"))      # no bytes copy
         self.count += len(rec)
 
     def close(self) -> None:

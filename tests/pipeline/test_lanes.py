@@ -97,3 +97,25 @@ def test_distractor_spots_are_not_lines():
     lm = L.track_lines(sh, np.full(n, -15.0), np.full(n, 15.0), np.full(n, -2.7), np.full(n, 1.9), cand)
     assert np.all(lm.n_lanes == 1)
     assert np.allclose(lm.bounds[:, :2], [3.0, -4.0], atol=0.01)
+
+
+def test_medians_match_pandas():
+    """The running and grouped medians the tracker uses give pandas' numbers."""
+    import pandas as pd
+
+    from arcs.pipeline.lanes import group_median, rolling_median
+
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=500)
+    x[rng.integers(0, 500, 60)] = np.nan
+    x[100:140] = np.nan                       # a gap longer than the window
+    for k in (1, 3, 25, 31):
+        ref = pd.Series(x).rolling(k, center=True, min_periods=1).median().to_numpy()
+        assert np.array_equal(rolling_median(x, k), ref, equal_nan=True)
+    keys = rng.integers(0, 40, 3000)
+    vals = rng.normal(size=3000).round(2)     # ties
+    vals[keys == 7] = np.nan                  # a group with no value
+    ref = pd.Series(vals).groupby(keys).median()
+    k, m = group_median(vals, keys)
+    assert np.array_equal(k, ref.index.to_numpy())
+    assert np.array_equal(m, ref.to_numpy(), equal_nan=True)
