@@ -17,7 +17,8 @@ dumps them, as the CLI prints only the total; the stage clock is switched
 to the process CPU time, so that the stage times hold on a shared machine).
 
 Peak RSS for a 1-hour session is a linear extrapolation from the two
-durations run (60 s and 600 s; ``--quick``: 20 s and 60 s), *not* a
+longest drives run (600 s and 1200 s, the latter from
+``data/scenes/long-1h.toml``; ``--quick``: 20 s and 60 s), *not* a
 measurement.
 
 Targets (issue 7): >= 50x real time on one core; peak RSS < 2 GB at 1 h.
@@ -37,6 +38,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = [ROOT / "data" / "scenes" / "long.toml", ROOT / "bench" / "scenes" / "long.toml"]
+# drives longer than long.toml's 10 minutes: the same drive six times over
+SCENE_1H = ROOT / "data" / "scenes" / "long-1h.toml"
 CACHE = ROOT / "build" / "bench"
 SEED = 1
 WARMUP_S = 20.0
@@ -85,8 +88,9 @@ def _heartbeat(what: str, stop: threading.Event, every: float = 30.0) -> None:
 
 def session(duration_s: float) -> Path:
     """The cached simulated session of ``duration_s`` seconds (generated
-    when missing or when the scene changed)."""
-    scene = _scene()
+    when missing or when the scene changed; beyond 600 s from the 1-hour
+    scene)."""
+    scene = SCENE_1H if duration_s > 600.0 else _scene()
     key = {"scene": hashlib.sha256(scene.read_bytes()).hexdigest()[:16],
            "duration_s": float(duration_s), "seed": SEED}
     out = CACHE / f"long_{int(round(duration_s))}s"
@@ -216,9 +220,12 @@ def _report(sess: Path, f: dict, r: dict) -> None:
 
 
 def run(quick: bool = False) -> None:
-    durations = (20.0, 60.0) if quick else (60.0, 600.0)
-    print(f"scene {_scene().relative_to(ROOT)}, seed {SEED}; cache {CACHE.relative_to(ROOT)}; "
-          f"durations {', '.join(f'{d:.0f} s' for d in durations)}", flush=True)
+    # 600 s: the issue's 10-minute drive (real-time factor); the longest two
+    # give the slope of peak RSS against drive time (1-hour extrapolation)
+    durations = (20.0, 60.0) if quick else (60.0, 600.0, 1200.0)
+    print(f"scene {_scene().relative_to(ROOT)} (beyond 600 s {SCENE_1H.relative_to(ROOT)}), seed {SEED}; "
+          f"cache {CACHE.relative_to(ROOT)}; durations {', '.join(f'{d:.0f} s' for d in durations)}",
+          flush=True)
     warm = session(WARMUP_S)
     sessions = [session(d) for d in durations]
     print(f"  warm-up run on the {WARMUP_S:.0f} s drive (numba cache) ...", flush=True)
@@ -231,24 +238,27 @@ def run(quick: bool = False) -> None:
         r = process(sess)
         _report(sess, f, r)
         rows.append((f, r))
-    (f1, r1), (f2, r2) = rows
-    d1, d2 = f1["duration_s"], f2["duration_s"]
-    if "killed_at_s" in r1 or "killed_at_s" in r2:
+    if any("killed_at_s" in r for _f, r in rows):
         print(f"\n  a run passed the {RSS_LIMIT_GB:g} GB RSS guard: the 1-hour peak RSS is "
               f"above that; no extrapolation")
         return
+    (f1, r1), (f2, r2) = rows[-2], rows[-1]
+    d1, d2 = f1["duration_s"], f2["duration_s"]
     slope = (r2["rss_mb"] - r1["rss_mb"]) / (d2 - d1)
-    rss_1h = r2["rss_mb"] + slope * (3600.0 - d2)
-    rtf = d2 / r2["wall_s"]
-    print(f"\n  peak RSS {r1['rss_mb']:.0f} MB at {d1:.0f} s, {r2['rss_mb']:.0f} MB at {d2:.0f} s: "
-          f"{slope:.3f} MB per drive second")
+    rss_1h = r2["rss_mb"] + max(slope, 0.0) * (3600.0 - d2)
+    print("\n  peak RSS: " + ", ".join(f"{r['rss_mb']:.0f} MB at {f['duration_s']:.0f} s" for f, r in rows)
+          + f": {slope:.3f} MB per drive second between the last two")
     print(f"  1-hour session: ~{rss_1h / 1024:.2f} GB peak RSS (LINEAR EXTRAPOLATION from "
           f"{d1:.0f} s and {d2:.0f} s, not measured; target < {TARGET_RSS_GB:.0f} GB): "
           f"{'meets' if rss_1h / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
-    rtf_cpu = d2 / r2["cpu_s"]
-    print(f"  real-time factor on the {d2:.0f} s drive: {rtf:.1f}x wall, {rtf_cpu:.1f}x per CPU "
+    f10, r10 = next(((f, r) for f, r in rows if f["duration_s"] == 600.0), rows[-1])
+    d10 = f10["duration_s"]
+    rtf = d10 / r10["wall_s"]
+    rtf_cpu = d10 / r10["cpu_s"]
+    print(f"  real-time factor on the {d10:.0f} s drive: {rtf:.1f}x wall, {rtf_cpu:.1f}x per CPU "
           f"second, on one core: {'meets' if rtf >= TARGET_RTF else 'MISSES'} the "
-          f"{TARGET_RTF:.0f}x target (wall; CPU time excludes waiting for a shared core)")
+          f"{TARGET_RTF:.0f}x target (wall, start-up included; CPU time excludes waiting for a "
+          f"shared core)")
     print(f"  machine load (1-min average) at the end: {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} cores")
 
