@@ -292,9 +292,14 @@ class _PointStore:
             if isinstance(r[2], dict):
                 if self._tmp is None:
                     self._tmp = tempfile.TemporaryDirectory(prefix="arcs-overhead-", dir=self.folder)
-                path = Path(self._tmp.name) / f"rec{len(self.records)}_{self.spilled}.npz"
-                np.savez(path, **r[2])
+                # raw field after field (no zip container, no CRC: a scratch
+                # file read back once or twice by this process)
+                path = Path(self._tmp.name) / f"rec{len(self.records)}_{self.spilled}.bin"
+                with open(path, "wb") as fh:
+                    for name, _dtype in _OV_FIELDS:
+                        r[2][name].tofile(fh)
                 nb = self._nbytes(r[2])
+                r.append(r[2]["sh"].size)
                 self.in_memory -= nb
                 self.spilled += nb
                 r[2] = path
@@ -305,8 +310,11 @@ class _PointStore:
     def _load(r):
         if isinstance(r[2], dict):
             return r[2]
-        with np.load(r[2]) as z:
-            return {k: z[k] for k in z.files}
+        out = {}
+        with open(r[2], "rb") as fh:
+            for name, dtype in _OV_FIELDS:
+                out[name] = np.fromfile(fh, dtype=dtype, count=r[3])
+        return out
 
     def __iter__(self):
         """Every record, in order (loaded one at a time)."""
@@ -678,9 +686,7 @@ class Analyser:
         occ = _structures.Occupancy()
         for rec in self.ovs:
             lane, _ = lm.lane_of(rec["sh"], rec["v"])
-            s = rec["sh"] + rec["ds"]
-            inroad = lane > 0
-            occ.add(s[inroad], rec["hq"][inroad], wide=(s, rec["v"], rec["hq"]))
+            occ.add_points(rec["sh"] + rec["ds"], rec["hq"], rec["v"], lane > 0)
         found = _structures.find_structures_binned(occ)
         sc_sensor = self.sc.get("sensor", int)
         sc_s = self.sc.get("s")

@@ -17,6 +17,7 @@ follows from the length along the drive and the height:
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 __all__ = ["find_structures", "find_structures_binned", "Occupancy", "DEFAULTS"]
 
@@ -85,6 +86,22 @@ class Occupancy:
                 nz = np.flatnonzero(cnt)
                 self._wide.append((nz // nc + b0, nz % nc + c0, cnt[nz], hmin[nz]))
 
+    def add_points(self, s, h, v, inroad) -> None:
+        """:meth:`add` for points of which those with ``inroad`` lie above
+        the road and all count for the vault test: one compiled pass, no
+        copies."""
+        s = np.ascontiguousarray(s, float)
+        if s.size == 0:
+            return
+        h = np.ascontiguousarray(h, float)
+        v = np.ascontiguousarray(v, float)
+        road, wide = _occupancy_kernel(s, h, v, np.ascontiguousarray(inroad, bool), self.bin_m,
+                                       self.v_bin_m)
+        if road[0].size:
+            self._road.append(road)
+        if wide[0].size:
+            self._wide.append(wide)
+
     def road_bins(self):
         """(bin, count, smin, smax, hmin) merged over every add, by bin."""
         if not self._road:
@@ -116,6 +133,50 @@ class Occupancy:
         np.minimum.at(out_h, inv, hmin)
         self._wide = [(u[:, 0], u[:, 1], out_c, out_h)]
         return u[:, 0], u[:, 1], out_c, out_h
+
+
+@njit(cache=True)
+def _occupancy_kernel(s, h, v, inroad, bin_m, v_bin_m):
+    """Occupancy.add's bins of one record in one pass: ((bin, count, smin,
+    smax, hmin) of the in-road points, (bin, vbin, count, hmin) of all)."""
+    n = s.size
+    b_lo = np.inf
+    b_hi = -np.inf
+    c_lo = np.inf
+    c_hi = -np.inf
+    for i in range(n):
+        b = np.floor(s[i] / bin_m)
+        c = np.floor(v[i] / v_bin_m)
+        b_lo = min(b_lo, b)
+        b_hi = max(b_hi, b)
+        c_lo = min(c_lo, c)
+        c_hi = max(c_hi, c)
+    nb = int(b_hi - b_lo) + 1
+    nc = int(c_hi - c_lo) + 1
+    cnt = np.zeros(nb, np.int64)
+    smin = np.full(nb, np.inf)
+    smax = np.full(nb, -np.inf)
+    hmin = np.full(nb, np.inf)
+    wcnt = np.zeros(nb * nc, np.int64)
+    wmin = np.full(nb * nc, np.inf)
+    for i in range(n):
+        b = int(np.floor(s[i] / bin_m) - b_lo)
+        c = int(np.floor(v[i] / v_bin_m) - c_lo)
+        k = b * nc + c
+        wcnt[k] += 1
+        wmin[k] = min(wmin[k], h[i])
+        if inroad[i]:
+            cnt[b] += 1
+            smin[b] = min(smin[b], s[i])
+            smax[b] = max(smax[b], s[i])
+            hmin[b] = min(hmin[b], h[i])
+    nz = np.flatnonzero(cnt)
+    wz = np.flatnonzero(wcnt)
+    b0 = np.int64(b_lo)
+    c0 = np.int64(c_lo)
+    road = (nz + b0, cnt[nz], smin[nz], smax[nz], hmin[nz])
+    wide = (wz // nc + b0, wz % nc + c0, wcnt[wz], wmin[wz])
+    return road, wide
 
 
 def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):

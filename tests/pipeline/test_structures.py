@@ -51,3 +51,22 @@ def test_short_piece_of_a_vault_is_a_tunnel_a_flat_deck_is_not():
     deck = 5.0 + 0.02 * v                     # crossfall only
     st = find_structures(s, deck, v=v)
     assert [x["kind"] for x in st] == ["bridge"]
+
+
+def test_occupancy_points_equals_add():
+    """The compiled one-pass occupancy gives the bins of the generic add."""
+    from arcs.pipeline.structures import Occupancy
+
+    rng = np.random.default_rng(3)
+    s = rng.uniform(100, 180, 20000)
+    v = rng.uniform(-7, 7, 20000)
+    h = rng.uniform(4, 6, 20000)
+    inroad = np.abs(v) < 5
+    a, b = Occupancy(), Occupancy()
+    for part in np.array_split(np.arange(s.size), 3):
+        a.add(s[part][inroad[part]], h[part][inroad[part]], wide=(s[part], v[part], h[part]))
+        b.add_points(s[part], h[part], v[part], inroad[part])
+    for x, y in zip(a.road_bins(), b.road_bins(), strict=True):
+        assert np.array_equal(x, y)
+    for x, y in zip(a.wide_cells(), b.wide_cells(), strict=True):
+        assert np.array_equal(x, y)
