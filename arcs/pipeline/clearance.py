@@ -107,7 +107,6 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
     j = 0
     j3 = 0
     prev = np.nan
-    prev3 = np.nan
     for f in range(nb):
         if not usable[f]:
             continue
@@ -128,10 +127,20 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
         n_all += 1
         if not core[r]:
             continue
-        if not abs(s - prev3) < 1.0:
-            j3 = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
-        prev3 = s
-        s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j3, iters_3d)
+        # contract chainage: the 3D section through the point lies h * T_z
+        # along from its vertical section (X - P(sh) = v n + h z, n normal
+        # to T); from there the Newton-like steps of PathFrame.project
+        # converge at once (to well below a micrometre after one)
+        if sh >= xp[0] and sh < xp[n_path - 1]:
+            j3 = min(max(j, 0), n_path - 2)
+            while xp[j3] > sh:
+                j3 -= 1
+            while xp[j3 + 1] <= sh:
+                j3 += 1
+            tz = Tsl[j3, 2] * (sh - xp[j3]) + T[j3, 2]
+        else:
+            tz = T[0, 2] if sh < xp[0] else T[n_path - 1, 2]
+        s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, sh + h * tz, j3, iters_3d)
         o_sh[n_core] = sh
         o_ds[n_core] = s3 - sh
         o_v[n_core] = v
@@ -588,7 +597,7 @@ class Analyser:
                 n_all, n_rec = _overhead_kernel(
                     fr.s, fr.p, fr.T, fr.Th, fr._sl_p, fr._sl_T, fr._sl_Th, xyz, usable,
                     c.shape[1], _road._scan_s(fr, c), np.ascontiguousarray(ccore),
-                    r_coef, r_left, r_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3, 3,
+                    r_coef, r_left, r_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3, 2,
                     b["flat"], b["core"], b["sh"], b["ds"], b["v"], b["h"], b["hq"])
                 _set_flat(c.cls, b["flat"][:n_all], CLS_OVERHEAD)
                 if n_rec:
