@@ -711,11 +711,12 @@ class Analyser:
         return an
 
     def _structure_points(self, st, lm):
-        """The overhead points of one structure (its chainage extent), as the
-        float64 arrays _measure reads, with their lane."""
+        """The overhead points of one structure (its chainage extent) with
+        their lane: chainages float64, lateral and heights as stored (float32,
+        0.5 um at 10 m; every fit converts what it gathers)."""
         a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
-        ov = {"sh": np.asarray(a["sh"], float), "v": a["v"].astype(float), "h": a["h"].astype(float),
-              "hq": a["hq"].astype(float), "sensor": a["sensor"]}
+        ov = {"sh": np.asarray(a["sh"], float), "v": a["v"], "h": a["h"], "hq": a["hq"],
+              "sensor": a["sensor"]}
         ov["s"] = ov["sh"] + a["ds"]
         lane, ov["left_v"] = lm.lane_of(ov["sh"], ov["v"])
         ov["lane"] = lane.astype(np.int16)
