@@ -102,7 +102,7 @@ def run_batch(sessions, out, *, scheduler: str | None = None, workers: int = 2,
     try:
         futures = [client.submit(_process_one, str(s), str(out / n), options, key=f"arcs-{n}",
                                  pure=False)
-                   for s, n in zip(sessions, names)]
+                   for s, n in zip(sessions, names, strict=True)]
         results: dict[str, BatchResult] = {}
         bar = None
         if progress:

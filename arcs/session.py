@@ -172,7 +172,7 @@ class _Fields:
             # started_utc written as a TOML date-time instead of a string
             if isinstance(v, _dt.datetime):
                 if v.tzinfo is not None:
-                    v = v.astimezone(_dt.timezone.utc).replace(tzinfo=None)
+                    v = v.astimezone(_dt.UTC).replace(tzinfo=None)
                     return v.isoformat() + "Z"
                 return v.isoformat()
             kind = str

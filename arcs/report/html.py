@@ -300,7 +300,7 @@ def _when(s: str) -> str:
     except ValueError:
         return s
     if d.tzinfo is not None:
-        d = d.astimezone(_dt.timezone.utc)
+        d = d.astimezone(_dt.UTC)
         return d.strftime("%Y-%m-%d %H:%M UTC")
     return d.strftime("%Y-%m-%d %H:%M")
 
@@ -484,7 +484,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
         "css": Markup(css),
         "viewer_js": Markup(js.replace("</", "<\\/")),
         "version": __version__,
-        "generated": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "generated": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "session_id": str(res.get("session", "")),
         "route": ses.route if ses is not None else str(res.get("route", "")),
         "operator": ses.operator if ses is not None else str(res.get("operator", "")),
