@@ -182,6 +182,25 @@ def _set_flat(arr, flat_idx, value) -> None:
         arr[np.unravel_index(flat_idx, arr.shape)] = value
 
 
+@njit(cache=True)
+def _unit_bins(x):
+    """Sorted distinct floor(x) of the finite values (one pass and a bitmap)."""
+    lo = np.inf
+    hi = -np.inf
+    for v in x:
+        if v == v and abs(v) < np.inf:
+            lo = min(lo, v)
+            hi = max(hi, v)
+    if not hi >= lo:
+        return np.zeros(0, np.int64)
+    b0 = np.int64(np.floor(lo))
+    seen = np.zeros(np.int64(np.floor(hi)) - b0 + 1, np.bool_)
+    for v in x:
+        if v == v and abs(v) < np.inf:
+            seen[np.int64(np.floor(v)) - b0] = True
+    return np.flatnonzero(seen) + b0
+
+
 def _role_of(session, sid):
     try:
         return session.sensor(sid).role or "detail"
@@ -373,14 +392,9 @@ class _RoadBuffer:
         self.occ = np.zeros(0, np.int64)     # 1 m bins of overhead sh seen so far
 
     def add(self, sh, v, h, overhead_sh, front_sh: float) -> None:
-        osh = np.asarray(overhead_sh, float)
-        osh = osh[np.isfinite(osh)]
+        osh = np.ascontiguousarray(overhead_sh, float)
         if osh.size:
-            b = np.floor(osh).astype(np.int64)
-            b0 = int(b.min())
-            seen = np.zeros(int(b.max()) - b0 + 1, bool)
-            seen[b - b0] = True
-            self.occ = np.union1d(self.occ, np.flatnonzero(seen) + b0)
+            self.occ = np.union1d(self.occ, _unit_bins(osh))
         if np.size(sh):
             self.pending.append((float(np.nanmax(sh)), sh, v, h))
         while self.pending and self.pending[0][0] < front_sh - self.lag:
