@@ -317,6 +317,8 @@ class RecReader:
         self._memo = crc_memo if crc_memo is not None and \
             (crc_memo.size, crc_memo.mtime_ns) == self._ident else None
         self._walked_to = self.data_offset     # records before this offset have been checked
+        # file offset of the payload of each record of the last read_block
+        self.block_payload_offsets = np.zeros(0, np.int64)
         self._rewind()
 
     def crc_memo(self) -> CrcMemo:
@@ -614,7 +616,9 @@ class RecReader:
         Returns ``(data, ends, t_ns, gaps)`` as :func:`read_rec` does, with
         offsets relative to this block's ``data`` (a gap at 0 means records
         were skipped just before the block), or None at the end of the
-        stream.  :attr:`stats` accumulates over the blocks read.  The first
+        stream.  :attr:`stats` accumulates over the blocks read;
+        :attr:`block_payload_offsets` then holds the file offset of each
+        returned record's payload (int64, one per ``ends``).  The first
         call after construction or an iteration starts at the first record.
         """
         if not self._started:
@@ -632,12 +636,13 @@ class RecReader:
             total += _collect(run, total, parts)
             if total < nbytes and parts:
                 # the window is reused by the next run: copy these out now
-                v, e, t, g = parts[-1]
+                v, *rest = parts[-1]
                 if not isinstance(v[0], bytes):
-                    parts[-1] = ([_joined(v)], e, t, g)
+                    parts[-1] = ([_joined(v)], *rest)
         if not parts:
             return None
         blk = _finish(parts)
+        self.block_payload_offsets = _cat([p[4] for p in parts])
         parts.clear()
         self._release()
         return blk
@@ -699,19 +704,20 @@ def _cat(parts: list[np.ndarray]) -> np.ndarray:
 
 def _collect(run: _Run, opos: int, parts: list) -> int:
     """Append to ``parts`` the run's good payloads (memoryviews) and their
-    ends, times and gaps as offsets from ``opos``; return the bytes added."""
+    ends, times and gaps as offsets from ``opos``, and their file offsets;
+    return the bytes added."""
     g = run.good
     if g.all():
-        lens, after_gap, t_ns = run.lens, run.after_gap, run.t_ns
+        lens, after_gap, t_ns, offs = run.lens, run.after_gap, run.t_ns, run.offs
         views = [_Raw(run.buf, run.rel, lens)] if run.views is None else run.views
     else:
-        lens, after_gap, t_ns = run.lens[g], run.after_gap[g], run.t_ns[g]
+        lens, after_gap, t_ns, offs = run.lens[g], run.after_gap[g], run.t_ns[g], run.offs[g]
         views = [_Raw(run.buf, run.rel[g], lens)] if run.views is None else \
             list(compress(run.views, g.tolist()))
     if not lens.size:
         return 0
     e = opos + np.cumsum(lens)
-    parts.append((views, e, t_ns, (e - lens)[after_gap]))
+    parts.append((views, e, t_ns, (e - lens)[after_gap], offs + _REC_HEAD.size))
     return int(e[-1]) - opos
 
 

@@ -63,7 +63,7 @@ from arcs.errors import DecodeError
 from arcs.io import cola
 
 __all__ = [
-    "Layout", "ScanSet", "SickStats", "ScanIndex",
+    "Layout", "ScanSet", "SickStats", "ScanIndex", "ScanMap",
     "encode_scan", "encode_scans",
     "decode_stream", "read_sick", "iter_sick", "read_sick_index",
 ]
@@ -647,9 +647,99 @@ class ScanIndex:
     # the CRC verdicts of the .rec records (arcs.io.rec.CrcMemo): passed to
     # iter_sick, a second pass over the unchanged file skips computing them
     crc_memo: object = None
+    # where each scan's telegram is in the file and whether it holds an
+    # echo (ScanMap): iter_sick(skip_empty=True, index=) then reads only those
+    scan_map: object = None
 
     def __len__(self) -> int:
         return int(self.scan.shape[0])
+
+
+@dataclass(frozen=True)
+class ScanMap:
+    """Where the telegram of every scan of a ``.rec`` file is (from the index pass).
+
+    The CoLa-B stream is the good record payloads back to back: stream
+    bytes ``rec_stream[r] ..`` of payload ``r`` are at file offset
+    ``rec_file[r]``.  Scan ``i`` (index order) is the telegram at stream
+    offset ``tel_stream[i]`` with body length ``tel_len[i]``, of layout
+    ``layouts[layout[i]]``; ``echo[i]`` says whether its DIST1 channel
+    holds a value that is not 0.  ``size`` and ``mtime_ns`` identify the
+    file as it was.
+    """
+
+    size: int
+    mtime_ns: int
+    rec_stream: np.ndarray      # int64 [R]
+    rec_file: np.ndarray        # int64 [R]
+    tel_stream: np.ndarray      # int64 [S]
+    tel_len: np.ndarray         # int64 [S]
+    layout: np.ndarray          # int32 [S]
+    echo: np.ndarray            # bool [S]
+    layouts: tuple
+
+
+class _ScanMapBuilder:
+    """Collects a ScanMap while the index pass decodes."""
+
+    def __init__(self):
+        self.rec_stream, self.rec_file = [], []
+        self.tel_stream, self.tel_len, self.layout, self.echo = [], [], [], []
+        self.layouts: dict[Layout, int] = {}
+        self.fed = 0                      # stream bytes handed to the decoder so far
+
+    def add_records(self, ends: np.ndarray, file_offs: np.ndarray) -> None:
+        """Records of one block (``ends`` offsets in the block's data)."""
+        if ends.size:
+            self.rec_stream.append(self.fed + np.concatenate([[0], ends[:-1]]))
+            self.rec_file.append(np.asarray(file_offs, np.int64))
+            self.fed += int(ends[-1])
+
+    def add_scans(self, tel_stream, lengths, lays, inv, groups, single) -> None:
+        ids = np.array([self.layouts.setdefault(lay, len(self.layouts)) for lay in lays], np.int32)
+        S = int(lengths.size)
+        echo = np.zeros(S, bool)
+        for sel, lay, a in groups:
+            # as iter_sick(skip_empty=True) judges: no DIST1 values, no echo
+            k = next((k for k, c in enumerate(lay.channels) if c[0] == "DIST1"), None)
+            if k is None or lay.channels[k][1] == 0 or not a.shape[0]:
+                continue
+            _, count, bits = lay.channels[k]
+            p = f"c16_{k}_" if bits == 16 else f"c8_{k - len(lay.ch16)}_"
+            echo[sel] = _channel_nonzero(a, p + "values", count * (bits // 8))
+        self.tel_stream.append(np.asarray(tel_stream, np.int64))
+        self.tel_len.append(np.asarray(lengths, np.int64))
+        self.layout.append(ids[inv] if S else np.zeros(0, np.int32))
+        self.echo.append(echo)
+
+    def finish(self, ident: tuple[int, int]) -> ScanMap:
+        def cat(parts, dtype):
+            return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
+
+        return ScanMap(ident[0], ident[1], cat(self.rec_stream, np.int64),
+                       cat(self.rec_file, np.int64), cat(self.tel_stream, np.int64),
+                       cat(self.tel_len, np.int64), cat(self.layout, np.int32),
+                       cat(self.echo, bool), tuple(self.layouts))
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_tel_nb(buf, rec_stream, rec_file, tel, n, out):  # pragma: no cover - compiled
+    """out[i] = the n stream bytes from stream offset tel[i]; the stream is
+    payload r (stream offsets rec_stream[r] .. rec_stream[r + 1]) at file
+    offset rec_file[r] of buf."""
+    nr = rec_stream.shape[0]
+    for i in range(tel.shape[0]):
+        a = tel[i]
+        r = np.searchsorted(rec_stream, a, side="right") - 1
+        o = 0
+        while o < n:
+            v = a + o
+            end = rec_stream[r + 1] if r + 1 < nr else v + (n - o)
+            take = min(n - o, end - v)
+            src = rec_file[r] + (v - rec_stream[r])
+            out[i, o:o + take] = buf[src:src + take]
+            o += take
+            r += 1
 
 
 class _Unwrap:
@@ -697,10 +787,11 @@ class _Decoder:
     """Stateful LMDscandata decoder: frames, groups and decodes chunks of a stream."""
 
     def __init__(self, sensor: str = "", path: str = "<stream>", index_only: bool = False,
-                 skip_empty: bool = False):
+                 skip_empty: bool = False, scan_map: _ScanMapBuilder | None = None):
         self.sensor = sensor
         self.path = path
         self.index_only = index_only
+        self.scan_map = scan_map      # index_only: collects where each scan's telegram is
         self.skip_empty = skip_empty
         self.tail = b""
         self.tail_ends = np.zeros(0, np.int64)
@@ -832,15 +923,8 @@ class _Decoder:
             a = _gather(buf, ss if single else ss[sel], lay.dtype)
             groups.append((sel, lay, a))
 
-        def per_scan(fld, dtype, fn=None):
-            if single:
-                v = groups[0][2][fld]
-                return np.ascontiguousarray(fn(v) if fn else v, dtype)
-            out = np.zeros((S,) + groups[0][2].dtype[fld].shape, dtype) if groups else \
-                np.zeros(0, dtype)
-            for sel, _, a in groups:
-                out[sel] = fn(a[fld]) if fn else a[fld]
-            return out
+        def per_scan(fld, dtype):
+            return _per_scan(groups, single, S, fld, dtype)
 
         w0 = self.uw["dev"].wraps
         prev_dev, prev_sc = self.uw["dev"].last_value, self.uw["sc"].last_value
@@ -859,6 +943,8 @@ class _Decoder:
             d = [c for c in lay.channels if c[0] == "DIST1"]
             n_beams[sel] = d[0][1] if d else 0
         if self.index_only:
+            if self.scan_map is not None:
+                self.scan_map.add_scans(self.base + ss, ls, lays, inv, groups, single)
             return ScanIndex(self.sensor, scan, host, dev, tx, tc, sc, scan_freq, n_beams, st)
         if self.skip_empty and S:
             # scans whose DIST1 holds no echo at all are left out before any
@@ -885,6 +971,16 @@ class _Decoder:
                     v[keep] for v in (scan, host, dev, tx, tc, sc, scan_freq, n_beams))
                 S = int(keep.sum())
                 lays = [g[1] for g in groups]
+
+        return self._assemble(groups, lays, single, S, scan, host, dev, tx, tc, sc, scan_freq,
+                              n_beams, st)
+
+    def _assemble(self, groups, lays, single, S, scan, host, dev, tx, tc, sc, scan_freq, n_beams,
+                  st) -> ScanSet:
+        """The ScanSet of decoded scans: header arrays given, beams and the
+        other per-scan blocks from ``groups`` ((sel, layout, telegrams))."""
+        def per_scan(fld, dtype):
+            return _per_scan(groups, single, S, fld, dtype)
 
         bmax = max((c[1] for lay in lays for c in lay.channels), default=self.bmax)
         self.bmax = bmax
@@ -992,6 +1088,16 @@ class _Decoder:
             timestamp=timestamp, events=events, stats=st)
 
 
+def _per_scan(groups, single: bool, S: int, fld: str, dtype) -> np.ndarray:
+    """Field ``fld`` of every scan of ``groups`` as one array."""
+    if single:
+        return np.ascontiguousarray(groups[0][2][fld], dtype)
+    out = np.zeros((S,) + groups[0][2].dtype[fld].shape, dtype) if groups else np.zeros(0, dtype)
+    for sel, _, a in groups:
+        out[sel] = a[fld]
+    return out
+
+
 def _chan_order(name: str):
     return (CHANNEL_NAMES.index(name) if name in CHANNEL_NAMES else 99, name)
 
@@ -1092,12 +1198,14 @@ def read_sick(path: str | os.PathLike) -> ScanSet:
 
 
 def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 0,
-                  skip_empty: bool = False, crc_memo=None, memo_out: list | None = None) -> Iterator:
+                  skip_empty: bool = False, crc_memo=None, memo_out: list | None = None,
+                  map_out: list | None = None) -> Iterator:
     from arcs.io.rec import RecReader
 
     with RecReader(path, mapped=True, crc_memo=crc_memo) as rd:
+        smap = _ScanMapBuilder() if map_out is not None and index_only else None
         dec = _Decoder(str(rd.header.get("sensor", "")), str(path), index_only=index_only,
-                       skip_empty=skip_empty)
+                       skip_empty=skip_empty, scan_map=smap)
         crc_seen = 0
         pending = SickStats()       # counts of chunks without scans, not yielded
         yielded = False
@@ -1105,6 +1213,8 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
 
         def emit(data, ends, times, gaps, final: bool):
             nonlocal crc_seen, pending, yielded, target
+            if smap is not None:
+                smap.add_records(ends, rd.block_payload_offsets)
             b0 = dec.base
             out = dec.feed(data, ends, times, gaps, final=final)
             if out.stats.scans and chunk_scans:
@@ -1134,12 +1244,15 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
         out = emit(*blk, final=True)
         if memo_out is not None:
             memo_out.append(rd.crc_memo())
+        if smap is not None:
+            map_out.append(smap.finish(rd._ident))
         if out is not None:
             yield out
 
 
 def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096, *,
-              skip_empty: bool = False, crc_memo=None) -> Iterator[ScanSet]:
+              skip_empty: bool = False, crc_memo=None, index: ScanIndex | None = None
+              ) -> Iterator[ScanSet]:
     """Decode a big ``.rec`` file in chunks with bounded memory.
 
     Parameters
@@ -1160,6 +1273,17 @@ def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096, *,
     crc_memo
         ``ScanIndex.crc_memo`` of :func:`read_sick_index` on this file: the
         record CRCs are not computed again (ignored when the file changed).
+    index
+        :func:`read_sick_index` of this file.  With ``skip_empty`` and an
+        index that holds a :class:`ScanMap` of the unchanged file (one
+        telegram layout), only the telegrams of the scans with an echo are
+        read, straight from where the index found them: no framing,
+        checksums or CRCs again, and the unwrapped clocks and counters are
+        the index's.  The scans are those of the full reading; chunks hold
+        ``chunk_scans`` kept scans each, each chunk's ``stats.scans``
+        counts the scans of the stream it covers and the last chunk carries
+        the index's other counts (summed over the chunks they equal the
+        full reading's).
 
     Yields
     ------
@@ -1173,8 +1297,68 @@ def iter_sick(path: str | os.PathLike, chunk_scans: int = 4096, *,
     """
     # 2 KiB per scan is between an LMS1xx (1.2 KiB) and an LMS4000 (3 KiB).
     chunk_scans = max(1, int(chunk_scans))
+    m = getattr(index, "scan_map", None)
+    if skip_empty and isinstance(m, ScanMap) and len(m.layouts) == 1 and m.echo.any():
+        try:
+            st = os.stat(path)
+        except OSError:
+            st = None
+        if st is not None and (st.st_size, st.st_mtime_ns) == (m.size, m.mtime_ns):
+            yield from _iter_mapped(path, index, chunk_scans)
+            return
     yield from _iter_decoded(path, chunk_scans * 2048, index_only=False, chunk_scans=chunk_scans,
                              skip_empty=skip_empty, crc_memo=crc_memo)
+
+
+def _iter_mapped(path, index: ScanIndex, chunk_scans: int) -> Iterator[ScanSet]:
+    """iter_sick(skip_empty=True) from the index's ScanMap (see there)."""
+    import copy
+    import mmap
+
+    m = index.scan_map
+    lay = m.layouts[0]
+    dt = lay.dtype
+    keep = np.flatnonzero(m.echo)
+    dec = _Decoder(index.sensor, str(path))
+    total = len(index)
+    with open(path, "rb") as f:
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        buf = np.frombuffer(mm, np.uint8)
+        covered = 0
+        released = 0
+        for c0 in range(0, keep.size, chunk_scans):
+            kc = keep[c0:c0 + chunk_scans]
+            raw = np.empty((kc.size, dt.itemsize), np.uint8)
+            _gather_tel_nb(buf, m.rec_stream, m.rec_file, m.tel_stream[kc], dt.itemsize, raw)
+            a = raw.view(dt)[:, 0]
+            last = c0 + chunk_scans >= keep.size
+            if last:
+                st = copy.deepcopy(index.stats)
+                st.scans = total - covered
+            else:
+                st = SickStats(scans=int(kc[-1]) + 1 - covered)
+            covered += st.scans
+            out = dec._assemble([(slice(None), lay, a)], [lay], True, int(kc.size),
+                                index.scan[kc], index.host_time_ns[kc],
+                                index.device_time_us[kc], index.transmit_time_us[kc],
+                                index.telegram_counter[kc], index.scan_counter[kc],
+                                index.scan_freq_hz[kc], index.n_beams[kc], st)
+            # drop the mapped pages read so far from this process (they
+            # stay in the page cache): memory stays bounded
+            r = int(np.searchsorted(m.rec_stream, m.tel_stream[kc[-1]], side="right")) - 1
+            upto = int(m.rec_file[max(r, 0)]) // mmap.PAGESIZE * mmap.PAGESIZE
+            if upto > released and hasattr(mm, "madvise"):
+                mm.madvise(mmap.MADV_DONTNEED, released, upto - released)
+                released = upto
+            yield out
+    finally:
+        buf = a = raw = None
+        try:
+            mm.close()
+        except BufferError:
+            # a view still held (a traceback in flight): released with it
+            pass
 
 
 def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int = 4096) -> ScanIndex:
@@ -1196,11 +1380,12 @@ def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int 
         against the road) saves a second pass over the file.
     """
     memo: list = []
+    smap: list = []
     if on_chunk is None:
         # 8 MB blocks: under glibc's largest mmap threshold (32 MB), so each
         # block's buffer reuses freed heap instead of faulting in fresh pages
         # (64 MB blocks spent a third of the pass in page faults)
-        parts = list(_iter_decoded(path, 8 << 20, index_only=True, memo_out=memo))
+        parts = list(_iter_decoded(path, 8 << 20, index_only=True, memo_out=memo, map_out=smap))
     else:
         chunk_scans = max(1, int(chunk_scans))
         parts = []
@@ -1217,4 +1402,5 @@ def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int 
     cat = {k: np.concatenate([getattr(p, k) for p in parts])
            for k in ("scan", "host_time_ns", "device_time_us", "transmit_time_us",
                      "telegram_counter", "scan_counter", "scan_freq_hz", "n_beams")}
-    return ScanIndex(parts[0].sensor, stats=st, crc_memo=memo[0] if memo else None, **cat)
+    return ScanIndex(parts[0].sensor, stats=st, crc_memo=memo[0] if memo else None,
+                     scan_map=smap[0] if smap else None, **cat)

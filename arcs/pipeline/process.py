@@ -198,17 +198,18 @@ def _ss_concat(parts):
 
 
 def _scan_chunks(path, chunk_scans: int, sensor_id: str | None = None, skip_empty: bool = False,
-                 crc_memo=None):
+                 crc_memo=None, index=None):
     """ScanSets of one scanner file in stream order: a ``.rec`` stream in
-    chunks (without the scans that hold no echo when ``skip_empty``), or a
-    ``.mat`` recording (docs/MATLAB.md) in one piece."""
+    chunks (without the scans that hold no echo when ``skip_empty``: then
+    read from where ``index``, the file's ``read_sick_index``, found them),
+    or a ``.mat`` recording (docs/MATLAB.md) in one piece."""
     if Path(path).suffix.lower() == ".mat":
         from arcs.report.matlab import read_mat_scanset
 
         return iter([read_mat_scanset(path, sensor_id)])
     from arcs.io.sick import iter_sick
 
-    return iter_sick(path, chunk_scans, skip_empty=skip_empty, crc_memo=crc_memo)
+    return iter_sick(path, chunk_scans, skip_empty=skip_empty, crc_memo=crc_memo, index=index)
 
 
 def _pitch_chunk(part, sc):
@@ -255,10 +256,10 @@ class _ScanStream:
     """
 
     def __init__(self, path, chunk_scans: int, sensor_id: str | None = None, skip_empty: bool = False,
-                 crc_memo=None):
+                 crc_memo=None, index=None):
         from arcs.io.sick import SickStats
 
-        self._it = _scan_chunks(path, chunk_scans, sensor_id, skip_empty, crc_memo)
+        self._it = _scan_chunks(path, chunk_scans, sensor_id, skip_empty, crc_memo, index)
         self._parts: list = []
         self.stats = SickStats()
         self._done = False
@@ -573,7 +574,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
         cuts[sc.id] = np.searchsorted(ts, edges, side="left")
         cuts[sc.id][-1] = ts.size
         streams[sc.id] = _ScanStream(session.path(sc), opts.reader_chunk_scans, sc.id, skip_read,
-                                     getattr(g["index"][sc.id], "crc_memo", None))
+                                     getattr(g["index"][sc.id], "crc_memo", None), g["index"][sc.id])
         ch = poses.chainage(g["t_scan"][sc.id])
         keep_sparse[sc.id] = _model_keep(ch, opts.model_spacing_m)
         keep_dense[sc.id] = _model_keep(ch, opts.model_spacing_overhead_m)
