@@ -201,6 +201,40 @@ def _unit_bins(x):
     return np.flatnonzero(seen) + b0
 
 
+@njit(cache=True)
+def _lanes_present(lane, ins):
+    """Sorted lane numbers (> 0) of the points ``ins``."""
+    top = 0
+    for i in range(lane.size):
+        if ins[i] and lane[i] > top:
+            top = lane[i]
+    seen = np.zeros(top + 1, np.bool_)
+    for i in range(lane.size):
+        if ins[i] and lane[i] > 0:
+            seen[lane[i]] = True
+    return np.flatnonzero(seen)
+
+
+@njit(cache=True)
+def _bin_min(s, h, ins, lane, ln, s0, width):
+    """Lowest ``h`` per ``width`` bin of chainage from ``s0`` of the points
+    ``ins`` in lane ``ln`` (NaN for an empty bin), up to the last occupied."""
+    nb = 0
+    for i in range(s.size):
+        if ins[i] and lane[i] == ln:
+            nb = max(nb, np.int64(np.floor((s[i] - s0) / width)) + 1)
+    low = np.full(nb, np.inf)
+    for i in range(s.size):
+        if ins[i] and lane[i] == ln:
+            b = np.int64(np.floor((s[i] - s0) / width))
+            if b >= 0 and h[i] < low[b]:
+                low[b] = h[i]
+    for b in range(nb):
+        if not low[b] < np.inf:
+            low[b] = np.nan
+    return low
+
+
 def _role_of(session, sid):
     try:
         return session.sensor(sid).role or "detail"
@@ -949,7 +983,7 @@ class Analyser:
         ov = {key: arr[a:b] for key, arr in ov.items()}
         ins = ins[a:b]
         self._trees = {}      # trees are keyed by indices into this structure's points
-        lanes_here = np.flatnonzero(np.bincount(ov["lane"][ins], minlength=1)[1:]) + 1
+        lanes_here = _lanes_present(ov["lane"], ins)
         # the lanes of the road here: from the lane model over the structure
         rows = (lm.sh >= s0 - 1) & (lm.sh <= s1 + 1)
         nl = lm.n_lanes[rows]
@@ -1127,13 +1161,8 @@ class Analyser:
             prof_k.append(np.full(ck_all.size, k2))
         ps, pc, pk_ = np.concatenate(prof_s), np.concatenate(prof_c), np.concatenate(prof_k)
         # raw lane profile over all points (for drawing): lowest quick height per 0.5 m bin
-        sel_all = np.flatnonzero(ins & (ov["lane"] == ln))
-        b = np.floor((ov["s"][sel_all] - s0) / 0.5).astype(int)
-        nb = int(b.max()) + 1 if b.size else 0
-        low = np.full(nb, np.inf)
-        np.minimum.at(low, b, ov["hq"][sel_all])
-        low[~np.isfinite(low)] = np.nan
-        lane_det = dict(lane=int(ln), profile_chainage_m=s0 + 0.5 * (np.arange(nb) + 0.5),
+        low = _bin_min(ov["s"], ov["hq"], ins, ov["lane"], ln, s0, 0.5)
+        lane_det = dict(lane=int(ln), profile_chainage_m=s0 + 0.5 * (np.arange(low.size) + 0.5),
                         profile_raw_clearance_m=low, fit_chainage_m=ps, fit_clearance_m=pc,
                         fit_sensor=pk_, min_chainage_m=float(ov["s"][i]),
                         min_offset_m=float(left_v - ov["v"][i]), min_clearance_m=float(clr),

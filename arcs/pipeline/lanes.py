@@ -418,12 +418,14 @@ class LaneModel:
         if self.sh.size == 0:
             return np.zeros(np.shape(v), int), np.full(np.shape(v), np.nan)
         sh = np.asarray(sh, float)
-        v = np.asarray(v, float)
+        v = np.asarray(v)
         shape = np.broadcast(sh, v).shape
+        vv = np.broadcast_to(v, shape)
+        vv = np.ascontiguousarray(vv if vv.dtype in (np.float32, np.float64) else vv.astype(float))
         lane, left = _lane_kernel(np.ascontiguousarray(self.sh, float),
                                   np.ascontiguousarray(self.bounds, float),
                                   np.ascontiguousarray(np.broadcast_to(sh, shape), float).reshape(-1),
-                                  np.ascontiguousarray(np.broadcast_to(v, shape), float).reshape(-1))
+                                  vv.reshape(-1))
         return lane.reshape(shape), left.reshape(shape)
 
     def offsets(self):
