@@ -8,7 +8,10 @@ detail scanner (70 deg upwards, 3 m range), mounted as in the contract's
 example session, and returns SensorClouds, the Trajectory and the truth.
 
 ``python -m tests.pipeline.clearance_eval SESSION [SESSION ...]`` runs the
-Analyser on simulated sessions (arcs.sim) and prints the error table.
+Analyser on simulated sessions (arcs.sim) and prints the error table;
+``--summary`` adds the table per scene (:func:`summarize`), ``--out FILE``
+writes it.  The sessions come from ``arcs simulate data/scenes/<scene>.toml
+--out DIR --seed N``.
 """
 
 from __future__ import annotations
