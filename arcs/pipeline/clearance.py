@@ -11,7 +11,11 @@ finds the structures and measures every lane:
 2. the underside at each candidate is a robust local plane fit over the
    neighbouring beams and scans of the same sensor
    (:func:`arcs.pipeline.road.local_fit`), not the noisy point itself (the
-   minimum of N noisy points is biased low by 2-3 sigma);
+   minimum of N noisy points is biased low by 2-3 sigma); the bottom of a
+   thin object seen by a few beams of one scan (a hanging pole: beams of
+   the same scan climb its side above it) is fitted from its own height
+   with a window one sigma high, so the side does not pull it up, and
+   carries a single beam's uncertainty;
 3. the road under it is a local fit of the road points (and of the wheel
    contact points from the trajectory in the profile scanner's blind
    sector), evaluated on the same plumb line;
