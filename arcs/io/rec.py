@@ -43,6 +43,14 @@ __all__ = ["MAGIC", "MAX_PAYLOAD", "Record", "RecStats", "CrcMemo", "RecReader",
 
 log = logging.getLogger(__name__)
 
+try:
+    # ISA-L's CRC-32 is the same function as zlib's (same polynomial, same
+    # result), computed with carry-less multiplication: about twice as fast
+    # per record here as zlib 1.2's, and the CRC is the bulk of an index pass
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:  # pragma: no cover - depends on the environment
+    _crc32 = zlib.crc32
+
 MAGIC = b"ARCSREC1"
 MAX_PAYLOAD = 16 * 1024 * 1024
 # magic, header length (u32 LE)
@@ -468,7 +476,7 @@ class RecReader:
             _crc_nb(buf, rel, lens, _CRC_T, got)
             bad = got != crcs
         else:
-            bad = np.fromiter(map(zlib.crc32, views), np.int64, len(views)) != crcs
+            bad = np.fromiter(map(_crc32, views), np.int64, len(views)) != crcs
         k = offs.size
         if bad.any():
             for i in np.flatnonzero(bad).tolist():

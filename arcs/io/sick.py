@@ -505,6 +505,19 @@ def _rows_nonzero(flat, words, pad, itemsize, lo, hi, out):  # pragma: no cover 
             p += 1
         if not hit:
             w = (p - pad) // 8
+            # 32 words OR-ed without a branch (a loop the compiler turns
+            # into vector instructions), then one test: most detail scans
+            # are all zeros and are read to the end
+            while p + 256 <= e:
+                acc = np.uint64(0)
+                for j in range(w, w + 32):
+                    acc |= words[j]
+                if acc != 0:
+                    hit = True
+                    break
+                w += 32
+                p += 256
+        if not hit:
             while p + 8 <= e:
                 if words[w] != 0:
                     hit = True

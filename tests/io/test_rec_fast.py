@@ -400,3 +400,15 @@ def test_reader_can_be_iterated_twice_and_mixed_with_blocks(tmp_path):
         blk = rd.read_block(10**6)
         b = _records(rd)
     assert a == b and len(a) == 3 and blk[0] == b"".join(r[1] for r in a)
+
+
+def test_record_crc_function_is_zlibs():
+    """The CRC the reader checks records with (ISA-L's when installed) is
+    zlib's CRC-32, on aligned and unaligned views of any length."""
+    from arcs.io import rec
+
+    rng = np.random.default_rng(11)
+    data = rng.integers(0, 256, 70_000, dtype=np.uint8).tobytes()
+    mv = memoryview(data)
+    for a, n in [(0, 1), (3, 7), (1, 4096), (5, 65_537), (0, 70_000)]:
+        assert rec._crc32(mv[a:a + n]) == zlib.crc32(mv[a:a + n])
