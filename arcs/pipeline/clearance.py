@@ -770,9 +770,14 @@ class Analyser:
         ov = {"sh": np.asarray(a["sh"], float), "v": a["v"], "h": a["h"], "hq": a["hq"],
               "sensor": a["sensor"]}
         ov["s"] = ov["sh"] + a["ds"]
-        lane, ov["left_v"] = lm.lane_of(ov["sh"], ov["v"])
+        lane, _left = lm.lane_of(ov["sh"], ov["v"])
+        del _left                    # the left border is looked up where needed (_left_v)
         ov["lane"] = lane.astype(np.int16)
         return ov
+
+    def _left_v(self, ov, idx):
+        """Lateral of the left road border at the points ``idx`` (m)."""
+        return self.lane_model.lane_of(np.asarray(ov["sh"])[idx], np.asarray(ov["v"])[idx])[1]
 
     def _road_near(self, s0, s1, margin_m: float = 10.0):
         """Road points (and their trees) around a structure; road_at reads them."""
@@ -1121,7 +1126,7 @@ class Analyser:
                                                ov["v"][i:i + 1] - self._sensor_v(k))[0],
                                      0.5 * abs(clr_refit - clr)))
                 clr = clr_refit
-        left_v = ov["left_v"][i]
+        left_v = self._left_v(ov, i)
         entry = dict(lane=int(ln), clearance_m=round(float(clr), 4), uncertainty_m=round(float(unc), 4),
                      chainage_m=round(float(ov["s"][i]), 3),
                      from_start_m=round(round(float(ov["s"][i]), 3) - round(s0, 3), 3),
@@ -1213,7 +1218,7 @@ class Analyser:
             idx = idx[:: int(np.ceil(idx.size / max_pts))]
         lm = self.lane_model
         rows = (lm.sh >= s0 - 5) & (lm.sh <= s1 + 5)
-        return dict(plan_s_m=ov["s"][idx], plan_offset_m=ov["left_v"][idx] - ov["v"][idx],
+        return dict(plan_s_m=ov["s"][idx], plan_offset_m=self._left_v(ov, idx) - ov["v"][idx],
                     plan_clearance_m=ov["hq"][idx], plan_sensor=ov["sensor"][idx],
                     lines_chainage_m=lm.sh[rows], lines_offset_m=lm.offsets()[rows])
 

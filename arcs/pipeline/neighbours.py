@@ -19,7 +19,7 @@ __all__ = ["SweepIndex", "AlongIndex"]
 def _bucket_sort(x, y, width):
     """Points ordered by bucket floor(x / width) (counting sort, stable:
     O(n) however the points come): (bucket start offsets, order, xs, ys,
-    first bucket, width used)."""
+    first bucket, width used); ``y`` may be empty (no ys)."""
     n = x.size
     lo = np.inf
     hi = -np.inf
@@ -35,7 +35,7 @@ def _bucket_sort(x, y, width):
     width = max(width, (hi - lo) / (4.0 * n + 1024.0))
     b0 = np.floor(lo / width)
     nb = int(np.floor(hi / width) - b0) + 1
-    key = np.empty(n, np.int64)
+    key = np.empty(n, np.int32)
     starts = np.zeros(nb + 1, np.int64)
     for i in range(n):
         k = int(np.floor(x[i] / width) - b0) if x[i] == x[i] else nb - 1
@@ -51,10 +51,12 @@ def _bucket_sort(x, y, width):
         order[fill[k]] = i
         fill[k] += 1
     xs = np.empty(n)
-    ys = np.empty(n)
+    ys = np.empty(n if y.size == n else 0)
     for j in range(n):
         xs[j] = x[order[j]]
-        ys[j] = y[order[j]]
+    if ys.size:
+        for j in range(n):
+            ys[j] = y[order[j]]
     return starts, order, xs, ys, b0, width
 
 
@@ -199,7 +201,7 @@ class AlongIndex:
         x = np.ascontiguousarray(x, float)
         self.n = x.size
         self.starts, self.order, self.xs, _ys, self.b0, self.width = _bucket_sort(
-            x, np.zeros(x.size), float(width))
+            x, np.zeros(0), float(width))
 
     def near(self, centres, reach: float) -> np.ndarray:
         """Sorted indices of the points within ``reach`` of any centre."""
