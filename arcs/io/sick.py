@@ -804,7 +804,7 @@ class _Decoder:
         self.sensor = sensor
         self.path = path
         self.index_only = index_only
-        self.scan_map = scan_map      # index_only: collects where each scan's telegram is
+        self.scan_map = scan_map      # collects where each scan's telegram is (index pass)
         self.skip_empty = skip_empty
         self.tail = b""
         self.tail_ends = np.zeros(0, np.int64)
@@ -955,9 +955,9 @@ class _Decoder:
         for sel, lay, _ in groups:
             d = [c for c in lay.channels if c[0] == "DIST1"]
             n_beams[sel] = d[0][1] if d else 0
+        if self.scan_map is not None:
+            self.scan_map.add_scans(self.base + ss, ls, lays, inv, groups, single)
         if self.index_only:
-            if self.scan_map is not None:
-                self.scan_map.add_scans(self.base + ss, ls, lays, inv, groups, single)
             return ScanIndex(self.sensor, scan, host, dev, tx, tc, sc, scan_freq, n_beams, st)
         if self.skip_empty and S:
             # scans whose DIST1 holds no echo at all are left out before any
@@ -1216,7 +1216,7 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
     from arcs.io.rec import RecReader
 
     with RecReader(path, mapped=True, crc_memo=crc_memo) as rd:
-        smap = _ScanMapBuilder() if map_out is not None and index_only else None
+        smap = _ScanMapBuilder() if map_out is not None else None
         dec = _Decoder(str(rd.header.get("sensor", "")), str(path), index_only=index_only,
                        skip_empty=skip_empty, scan_map=smap)
         crc_seen = 0
@@ -1403,7 +1403,7 @@ def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int 
         chunk_scans = max(1, int(chunk_scans))
         parts = []
         for part in _iter_decoded(path, chunk_scans * 2048, index_only=False, chunk_scans=chunk_scans,
-                                  memo_out=memo):
+                                  memo_out=memo, map_out=smap):
             on_chunk(part)
             parts.append(part)
             parts[-1] = ScanIndex(part.sensor, part.scan, part.host_time_ns, part.device_time_us,

@@ -18,8 +18,8 @@ from arcs.pipeline.process import _ss_concat
 KIND = "sick-lmdscandata"
 
 
-def _read_both(path, chunk_scans=64):
-    idx = sick.read_sick_index(path)
+def _read_both(path, chunk_scans=64, on_chunk=None):
+    idx = sick.read_sick_index(path, on_chunk=on_chunk, chunk_scans=chunk_scans)
     old = list(sick.iter_sick(path, chunk_scans, skip_empty=True, crc_memo=idx.crc_memo))
     new = list(sick.iter_sick(path, chunk_scans, skip_empty=True, crc_memo=idx.crc_memo, index=idx))
     return idx, old, new
@@ -121,6 +121,21 @@ def test_map_read_equals_full_read_on_a_damaged_stream(tmp_path, monkeypatch):
     assert sum(p.stats.scans for p in new) == len(idx)
     _no_full_decode(monkeypatch)
     assert len(list(sick.iter_sick(path, 64, skip_empty=True, index=idx))) == len(new)
+
+
+def test_map_of_an_index_that_decodes_the_beams(tmp_path):
+    """The profile scanner's index pass hands every chunk with its beams to
+    on_chunk: its map is the same as the index-only one."""
+    data, _ = _stream(150, 8)
+    path = _write(tmp_path / "p.rec", data, np.random.default_rng(8), bad_crc=(20,))
+    seen = []
+    idx, old, new = _read_both(path, 32, on_chunk=seen.append)
+    assert sum(len(p) for p in seen) == len(idx)
+    ref = sick.read_sick_index(path).scan_map
+    for f in dataclasses.fields(sick.ScanMap):
+        a, b = getattr(idx.scan_map, f.name), getattr(ref, f.name)
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, f.name
+    _assert_same(old, new)
 
 
 @pytest.mark.parametrize("chunk_scans", [1, 7, 4096])
