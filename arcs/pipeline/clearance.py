@@ -746,8 +746,8 @@ class Analyser:
         # ---- structures: where the overhead points above the road lie
         occ = _structures.Occupancy()
         for rec in self.ovs:
-            lane, _ = lm.lane_of(rec["sh"], rec["v"])
-            occ.add_points(rec["sh"] + rec["ds"], rec["hq"], rec["v"], lane > 0)
+            occ.add_points(rec["sh"], rec["hq"], rec["v"], lm.lane_only(rec["sh"], rec["v"]) > 0,
+                           ds=rec["ds"])
         found = _structures.find_structures_binned(occ)
         sc_sensor = self.sc.get("sensor", int)
         sc_s = self.sc.get("s")
@@ -770,9 +770,8 @@ class Analyser:
         ov = {"sh": np.asarray(a["sh"], float), "v": a["v"], "h": a["h"], "hq": a["hq"],
               "sensor": a["sensor"]}
         ov["s"] = ov["sh"] + a["ds"]
-        lane, _left = lm.lane_of(ov["sh"], ov["v"])
-        del _left                    # the left border is looked up where needed (_left_v)
-        ov["lane"] = lane.astype(np.int16)
+        # the left border is looked up only where needed (_left_v)
+        ov["lane"] = lm.lane_only(ov["sh"], ov["v"])
         return ov
 
     def _left_v(self, ov, idx):

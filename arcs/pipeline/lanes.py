@@ -347,6 +347,27 @@ def _nearest_row(xs, q):
 
 
 @njit(cache=True)
+def _lane_only_kernel(xs, bounds, sh, v):
+    """_lane_kernel's lane numbers only (int8; no border)."""
+    n = v.size
+    L = bounds.shape[1]
+    lane = np.zeros(n, np.int8)
+    g = 0
+    for i in range(n):
+        r, g = _nearest_one(xs, sh[i], g)
+        cnt = 0
+        nb = 0
+        for k in range(L):
+            b = bounds[r, k]
+            if b == b:
+                nb += 1
+                if b >= v[i]:
+                    cnt += 1
+        lane[i] = cnt if (cnt >= 1 and cnt <= nb - 1) else 0
+    return lane
+
+
+@njit(cache=True)
 def _lane_kernel(xs, bounds, sh, v):
     """LaneModel.lane_of per place: in the nearest cross-section, the
     number of boundaries left of (>=) it, when it lies between the
@@ -427,6 +448,17 @@ class LaneModel:
                                   np.ascontiguousarray(np.broadcast_to(sh, shape), float).reshape(-1),
                                   vv.reshape(-1))
         return lane.reshape(shape), left.reshape(shape)
+
+    def lane_only(self, sh, v):
+        """:meth:`lane_of` without the left border: lane numbers (N,) int8
+        (what a pass over millions of points needs, at an eighth of the memory)."""
+        sh = np.ascontiguousarray(sh, float).reshape(-1)
+        v = np.asarray(v).reshape(-1)
+        if self.sh.size == 0:
+            return np.zeros(v.shape, np.int8)
+        v = np.ascontiguousarray(v if v.dtype in (np.float32, np.float64) else v.astype(float))
+        return _lane_only_kernel(np.ascontiguousarray(self.sh, float),
+                                 np.ascontiguousarray(self.bounds, float), sh, v)
 
     def offsets(self):
         """Boundaries as offsets from the left border (m, rightwards +)."""

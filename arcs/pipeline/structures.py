@@ -86,17 +86,16 @@ class Occupancy:
                 nz = np.flatnonzero(cnt)
                 self._wide.append((nz // nc + b0, nz % nc + c0, cnt[nz], hmin[nz]))
 
-    def add_points(self, s, h, v, inroad) -> None:
+    def add_points(self, s, h, v, inroad, ds=None) -> None:
         """:meth:`add` for points of which those with ``inroad`` lie above
         the road and all count for the vault test: one compiled pass, no
-        copies."""
+        copies.  With ``ds`` the chainages are ``s + ds``."""
         s = np.ascontiguousarray(s, float)
         if s.size == 0:
             return
-        h = np.ascontiguousarray(h, float)
-        v = np.ascontiguousarray(v, float)
-        road, wide = _occupancy_kernel(s, h, v, np.ascontiguousarray(inroad, bool), self.bin_m,
-                                       self.v_bin_m)
+        ds = np.zeros(0) if ds is None else np.ascontiguousarray(ds)
+        road, wide = _occupancy_kernel(s, ds, np.ascontiguousarray(h), np.ascontiguousarray(v),
+                                       np.ascontiguousarray(inroad, bool), self.bin_m, self.v_bin_m)
         if road[0].size:
             self._road.append(road)
         if wide[0].size:
@@ -136,10 +135,15 @@ class Occupancy:
 
 
 @njit(cache=True)
-def _occupancy_kernel(s, h, v, inroad, bin_m, v_bin_m):
+def _occupancy_kernel(s_base, ds, h, v, inroad, bin_m, v_bin_m):
     """Occupancy.add's bins of one record in one pass: ((bin, count, smin,
-    smax, hmin) of the in-road points, (bin, vbin, count, hmin) of all)."""
-    n = s.size
+    smax, hmin) of the in-road points, (bin, vbin, count, hmin) of all);
+    chainage s_base + ds (ds may be empty: s_base)."""
+    n = s_base.size
+    has_ds = ds.size == n
+    s = np.empty(n)
+    for i in range(n):
+        s[i] = s_base[i] + ds[i] if has_ds else s_base[i]
     b_lo = np.inf
     b_hi = -np.inf
     c_lo = np.inf
