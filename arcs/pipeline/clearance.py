@@ -239,6 +239,29 @@ def _bin_min(s, h, ins, lane, ln, s0, width):
     return low
 
 
+def _release_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc's malloc_trim).
+
+    numpy's arrays below glibc's mmap threshold come from the heap, which
+    does not shrink by itself: after a tunnel's millions of points the next
+    structure would start from that high-water mark, and a long survey's
+    peak would grow with every structure.  No-op where there is no glibc.
+    """
+    global _TRIM
+    if _TRIM is None:
+        try:
+            import ctypes
+
+            _TRIM = ctypes.CDLL(None).malloc_trim
+        except (OSError, AttributeError):
+            _TRIM = False
+    if _TRIM:
+        _TRIM(0)
+
+
+_TRIM = None
+
+
 def _role_of(session, sid):
     try:
         return session.sensor(sid).role or "detail"
@@ -711,6 +734,7 @@ class Analyser:
     def _finish(self) -> Analysis:
         o = self.o
         self._scratch = None        # add_chunk's buffers
+        _release_memory()
         an = Analysis()
         xs = {k: self.xs.get(k) for k in ("t", "sh", "s", "v_org", "h_org", "left", "right",
                                            "blind_lo", "blind_hi")}
@@ -749,6 +773,7 @@ class Analyser:
             occ.add_points(rec["sh"], rec["hq"], rec["v"], lm.lane_only(rec["sh"], rec["v"]) > 0,
                            ds=rec["ds"])
         found = _structures.find_structures_binned(occ)
+        _release_memory()
         sc_sensor = self.sc.get("sensor", int)
         sc_s = self.sc.get("s")
         for k, st in enumerate(found, start=1):
@@ -756,6 +781,9 @@ class Analyser:
             ov = self._structure_points(st, lm)
             self._road_near(st["start_chainage_m"], st["end_chainage_m"])
             entry, det = self._measure(k, st, ov, lm, sc_sensor, sc_s)
+            del ov
+            self._trees = {}
+            _release_memory()
             an.structures.append(entry)
             det["summary"] = entry
             an.details.append(det)

@@ -539,6 +539,10 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     _check_out(out, opts.force)
     g = _global_pass(session, opts, timer)
     poses, traj = g["poses"], g["traj"]
+    # the attitude and odometry samples went into the trajectory: not kept
+    # through the drive (on a long survey they are hundreds of MB)
+    for k in ("att", "odo", "fits"):
+        g.pop(k, None)
     hook_opts = opts.hook_options()
 
     mixed_mod = _optional("arcs.pipeline.mixed") if opts.mixed_filter else None
