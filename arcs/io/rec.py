@@ -226,11 +226,12 @@ class _Raw:
         return bytes(out)
 
 
-def _joined(items: list) -> bytes:
-    """The payloads of one part (memoryviews or bytes, or one _Raw) as bytes."""
+def _joined(items: list, prefix: bytes = b"") -> bytes:
+    """``prefix`` and the payloads of one part (memoryviews or bytes, or one
+    _Raw) as bytes."""
     if len(items) == 1 and isinstance(items[0], _Raw):
-        return items[0].tobytes()
-    return b"".join(items)
+        return prefix + items[0].tobytes() if prefix else items[0].tobytes()
+    return b"".join([prefix, *items]) if prefix else b"".join(items)
 
 
 @dataclass
@@ -617,7 +618,8 @@ class RecReader:
                 if ok:
                     yield Record(t, bytes(v), off, gap)
 
-    def read_block(self, nbytes: int) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None:
+    def read_block(self, nbytes: int, prefix: bytes = b""
+                   ) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None:
         """The next block of good records, cut at the first record boundary
         at or after ``nbytes`` payload bytes (the last block may be shorter).
 
@@ -628,6 +630,9 @@ class RecReader:
         :attr:`block_payload_offsets` then holds the file offset of each
         returned record's payload (int64, one per ``ends``).  The first
         call after construction or an iteration starts at the first record.
+        ``data`` starts with ``prefix`` when one is given (the caller's
+        carried bytes, joined in the same copy); ``ends`` and ``gaps`` are
+        then offsets after it.
         """
         if not self._started:
             self._rewind()
@@ -649,7 +654,7 @@ class RecReader:
                     parts[-1] = ([_joined(v)], *rest)
         if not parts:
             return None
-        blk = _finish(parts)
+        blk = _finish(parts, prefix)
         self.block_payload_offsets = _cat([p[4] for p in parts])
         parts.clear()
         self._release()
@@ -729,11 +734,12 @@ def _collect(run: _Run, opos: int, parts: list) -> int:
     return int(e[-1]) - opos
 
 
-def _finish(parts: list) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray]:
+def _finish(parts: list, prefix: bytes = b"") -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray]:
     if len(parts) == 1:
-        data = _joined(parts[0][0])
+        data = _joined(parts[0][0], prefix)
     else:
-        data = b"".join([v.tobytes() if isinstance(v, _Raw) else v for p in parts for v in p[0]])
+        data = b"".join([prefix] + [v.tobytes() if isinstance(v, _Raw) else v
+                                    for p in parts for v in p[0]])
     return (data, _cat([p[1] for p in parts]), _cat([p[2] for p in parts]),
             _cat([p[3] for p in parts]))
 

@@ -817,19 +817,23 @@ class _Decoder:
         self.bmax = 0                 # beam axis of the last chunk (kept for empty chunks)
 
     # -- framing ---------------------------------------------------------
-    def feed(self, data, ends, t_ns, gaps, final: bool):
+    def feed(self, data, ends, t_ns, gaps, final: bool, with_tail: bool = False):
         """Decode ``data`` (after the carried tail).  ``ends``/``gaps`` are
-        offsets in ``data``.  Returns a ScanSet or ScanIndex."""
+        offsets in ``data``.  Returns a ScanSet or ScanIndex.  With
+        ``with_tail`` the data already starts with the carried tail (the
+        reader joined it in: one copy of the block less) and ``ends``/``gaps``
+        are offsets after it."""
         ends = np.asarray(ends, np.int64)
         t_ns = np.asarray(t_ns, np.int64)
         gaps = np.asarray(gaps, np.int64)
-        n_new = len(data)
+        nt = len(self.tail)
+        n_new = len(data) - (nt if with_tail else 0)
         if ends.shape != t_ns.shape or (n_new and (ends.size == 0 or ends[-1] != n_new)):
             raise ValueError(f"record ends/times do not cover the {n_new} data bytes "
                              f"({ends.size} ends, {t_ns.size} times)")
-        nt = len(self.tail)
         if nt:
-            buf = np.frombuffer(self.tail + bytes(data), np.uint8)
+            buf = cola._readonly(data) if with_tail else \
+                np.frombuffer(self.tail + bytes(data), np.uint8)
             ends = np.concatenate([self.tail_ends, ends + nt])
             t_ns = np.concatenate([self.tail_t, t_ns])
             gaps = gaps + nt
@@ -1224,12 +1228,12 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
         yielded = False
         target = target_bytes
 
-        def emit(data, ends, times, gaps, final: bool):
+        def emit(data, ends, times, gaps, final: bool, with_tail: bool = True):
             nonlocal crc_seen, pending, yielded, target
             if smap is not None:
                 smap.add_records(ends, rd.block_payload_offsets)
             b0 = dec.base
-            out = dec.feed(data, ends, times, gaps, final=final)
+            out = dec.feed(data, ends, times, gaps, final=final, with_tail=with_tail)
             if out.stats.scans and chunk_scans:
                 # aim the next chunk at chunk_scans scans of this stream's size
                 target = max(1, chunk_scans * (dec.base - b0) // out.stats.scans)
@@ -1247,14 +1251,17 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
         # read_block cuts at the first record boundary at or after `target`
         # bytes; only the last block can be shorter (memory-mapped: each
         # block's pages are dropped once it is cut, so memory stays bounded)
-        while (blk := rd.read_block(target)) is not None and len(blk[0]) >= target:
+        # the reader joins the decoder's carried tail in front of each block
+        while (blk := rd.read_block(target, dec.tail)) is not None and \
+                len(blk[0]) - len(dec.tail) >= target:
             out = emit(*blk, final=False)
             if out is not None:
                 yield out
         if blk is None:
             z = np.zeros(0, np.int64)
-            blk = (b"", z, z, z)
-        out = emit(*blk, final=True)
+            out = emit(b"", z, z, z, final=True, with_tail=False)
+        else:
+            out = emit(*blk, final=True)
         if memo_out is not None:
             memo_out.append(rd.crc_memo())
         if smap is not None:

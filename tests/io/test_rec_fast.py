@@ -412,3 +412,25 @@ def test_record_crc_function_is_zlibs():
     mv = memoryview(data)
     for a, n in [(0, 1), (3, 7), (1, 4096), (5, 65_537), (0, 70_000)]:
         assert rec._crc32(mv[a:a + n]) == zlib.crc32(mv[a:a + n])
+
+
+@pytest.mark.parametrize("sizes", [[100] * 40, [3000, 20, 7000, 5] * 5])
+def test_read_block_prefix_and_payload_offsets(tmp_path, sizes):
+    """read_block(n, prefix): the prefix joined in front of the same block;
+    block_payload_offsets point at each returned payload in the file."""
+    p = tmp_path / "a.rec"
+    raw, _, offs = _build(p, sizes, [5] * len(sizes), 3)
+    # a damaged record is left out of the offsets as of the block
+    raw[offs[3] + 16] ^= 1
+    p.write_bytes(bytes(raw))
+    with RecReader(p, mapped=True) as a, RecReader(p, mapped=True) as b:
+        while (x := a.read_block(700)) is not None:
+            y = b.read_block(700, b"carried")
+            assert y[0] == b"carried" + x[0]
+            for u, v in zip(x[1:], y[1:], strict=True):
+                np.testing.assert_array_equal(u, v)
+            starts = np.concatenate([[0], x[1][:-1]])
+            for s, e, o in zip(starts, x[1], b.block_payload_offsets, strict=True):
+                assert raw[o:o + (e - s)] == x[0][s:e]
+            assert offs[3] + 16 not in b.block_payload_offsets.tolist()
+        assert b.read_block(700, b"carried") is None
