@@ -43,6 +43,7 @@ SCENE_1H = ROOT / "data" / "scenes" / "long-1h.toml"
 CACHE = ROOT / "build" / "bench"
 SEED = 1
 WARMUP_S = 20.0
+BASELINE_REV = "ce2638d"      # end of session 1 (before the issue-7 streaming and speed work)
 TARGET_RTF = 50.0
 TARGET_RSS_GB = 2.0
 # a child past this RSS is stopped (the machine is shared); ARCS_BENCH_RSS_LIMIT_GB overrides
@@ -137,9 +138,29 @@ def _facts(sess: Path) -> dict:
             "sizes": sizes, "scanners": sensors}
 
 
-def process(sess: Path) -> dict:
-    """Run ``arcs process`` on one core; wall time, peak RSS, stage timings."""
-    out = CACHE / "out" / sess.name
+def baseline_tree() -> Path | None:
+    """A checkout of the baseline revision (``ARCS_BENCH_BASELINE``, default
+    the end of session 1, before the streaming/speed work of issue 7) under
+    build/bench/, made with ``git worktree``; None when git cannot."""
+    rev = os.environ.get("ARCS_BENCH_BASELINE", BASELINE_REV)
+    if rev in ("", "none"):
+        return None
+    tree = CACHE / f"baseline-{rev}"
+    if (tree / "arcs" / "__init__.py").is_file():
+        return tree
+    try:
+        subprocess.run(["git", "worktree", "add", "--detach", "-f", str(tree), rev], cwd=ROOT,
+                       check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError) as err:
+        print(f"  no baseline checkout of {rev} ({err}); baseline skipped")
+        return None
+    return tree
+
+
+def process(sess: Path, code: Path | None = None, tag: str = "") -> dict:
+    """Run ``arcs process`` on one core; wall time, peak RSS, stage timings.
+    ``code``: another checkout of arcs to run instead (the baseline)."""
+    out = CACHE / "out" / (sess.name + tag)
     out.mkdir(parents=True, exist_ok=True)
     tfile = out / "bench_timings.json"
     tfile.unlink(missing_ok=True)
@@ -147,6 +168,8 @@ def process(sess: Path) -> dict:
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0", *cmd]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, cwd=ROOT, env=env)
     # guard the shared machine: stop the child when its RSS passes the limit
@@ -253,6 +276,20 @@ def run(quick: bool = False) -> None:
           f"{'meets' if rss_1h / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
     f10, r10 = next(((f, r) for f, r in rows if f["duration_s"] == 600.0), rows[-1])
     d10 = f10["duration_s"]
+    base = None if quick else baseline_tree()
+    if base is not None:
+        s10 = next(sess for sess in sessions if _facts(sess)["duration_s"] == d10)
+        print(f"\n  baseline {base.name} on the {d10:.0f} s drive (same machine, same run) ...", flush=True)
+        process(session(WARMUP_S), code=base, tag="-baseline")
+        rb = process(s10, code=base, tag="-baseline")
+        if "killed_at_s" in rb:
+            print(f"  baseline passed the {RSS_LIMIT_GB:g} GB RSS guard after {rb['killed_at_s']:.0f} s")
+        else:
+            print(f"  baseline: wall {rb['wall_s']:.1f} s, CPU {rb['cpu_s']:.1f} s, peak RSS "
+                  f"{rb['rss_mb']:.0f} MB, real-time factor {d10 / rb['wall_s']:.1f}x")
+            print(f"  now vs baseline: {rb['wall_s'] / r10['wall_s']:.2f}x faster (wall), "
+                  f"{rb['cpu_s'] / r10['cpu_s']:.2f}x less CPU, peak RSS "
+                  f"{r10['rss_mb'] / rb['rss_mb']:.2f} of the baseline's")
     rtf = d10 / r10["wall_s"]
     rtf_cpu = d10 / r10["cpu_s"]
     print(f"  real-time factor on the {d10:.0f} s drive: {rtf:.1f}x wall, {rtf_cpu:.1f}x per CPU "
