@@ -111,6 +111,8 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
     j = 0
     j3 = 0
     prev = np.nan
+    last_row = -1
+    last_sh = np.nan
     for f in range(nb):
         if not usable[f]:
             continue
@@ -120,7 +122,14 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
             j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
         prev = s
         x0, x1, x2 = xyz[f, 0], xyz[f, 1], xyz[f, 2]
-        sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters_h)
+        # the previous beam of the same scan lies a few mm along from this
+        # one: its section is a far closer start than the scan's
+        if r == last_row and last_sh == last_sh:
+            sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, last_sh, j, iters_h - 1)
+        else:
+            sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters_h)
+        last_row = r
+        last_sh = sh
         if not np.isfinite(h):
             continue
         hov = h - (coef[r, 0] + coef[r, 1] * v + coef[r, 2] * v * v)
