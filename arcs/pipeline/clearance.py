@@ -1354,7 +1354,7 @@ def _write_dir(details, d: Path, structures=None) -> None:
                     lm[k] = _jsonable(v)
             lanes_meta.append(lm)
         fn = f"structure_{st['id']}.npz"
-        np.savez_compressed(d / fn, **arrays)
+        np.savez(d / fn, **arrays)          # uncompressed: written once, read once by the report
         meta["file"] = fn
         meta["lane_details"] = lanes_meta
         meta["sensors"] = det.get("sensors")     # names for the *_sensor index arrays
