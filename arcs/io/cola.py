@@ -69,6 +69,9 @@ class Frames:
     checksum_failures: int    # telegrams whose XOR did not match (dropped)
     gap_dropped: int          # telegrams that spanned a gap (dropped)
     gap_dropped_bytes: int    # bytes of those telegrams before the gap
+    # bool [T]: with split(nonzero_range=), some byte of the range is not 0
+    # (False for telegrams of another length)
+    nonzero: np.ndarray | None = None
 
     @property
     def end(self) -> np.ndarray:
@@ -98,12 +101,40 @@ def _xor_nb(buf, words, a0, lo, hi):  # pragma: no cover - compiled
     return x
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _xor_or_nb(buf, words, a0, lo, hi):  # pragma: no cover - compiled
+    # (XOR of buf[lo:hi], whether some byte of it is not 0), as _xor_nb
+    x = np.uint8(0)
+    o = np.uint8(0)
+    k = lo
+    while k < hi and (k - a0) % 8 != 0:
+        x ^= buf[k]
+        o |= buf[k]
+        k += 1
+    w = np.uint64(0)
+    v = np.uint64(0)
+    while k + 8 <= hi:
+        u = words[(k - a0) // 8]
+        w ^= u
+        v |= u
+        k += 8
+    while k < hi:
+        x ^= buf[k]
+        o |= buf[k]
+        k += 1
+    for _ in range(8):
+        x ^= np.uint8(w & np.uint64(0xFF))
+        w >>= np.uint64(8)
+    return x, (o != 0) or (v != 0)
+
+
 @numba.njit(cache=True, nogil=True)
-def _split_nb(buf, words, a0, gaps, max_body, final):  # pragma: no cover - compiled
+def _split_nb(buf, words, a0, gaps, max_body, final, olen, olo, ohi):  # pragma: no cover - compiled
     n = buf.shape[0]
     ng = gaps.shape[0]
     starts = np.empty(n // 10 + 1, np.int64)
     lengths = np.empty(n // 10 + 1, np.int64)
+    nonzero = np.zeros(n // 10 + 1, np.bool_)
     t = 0
     garbage = 0
     bad = 0
@@ -142,7 +173,15 @@ def _split_nb(buf, words, a0, gaps, max_body, final):  # pragma: no cover - comp
             continue
         if end > n:
             break  # telegram incomplete: tail
-        x = _xor_nb(buf, words, a0, p + 8, end - 1)
+        if ln == olen:
+            # a telegram of the length asked about: whether its bytes
+            # olo:ohi are all 0 comes with the checksum's reading
+            x = _xor_nb(buf, words, a0, p + 8, p + olo)
+            x2, nz = _xor_or_nb(buf, words, a0, p + olo, p + ohi)
+            x ^= x2 ^ _xor_nb(buf, words, a0, p + ohi, end - 1)
+            nonzero[t] = nz
+        else:
+            x = _xor_nb(buf, words, a0, p + 8, end - 1)
         if x != buf[end - 1]:
             if end + 4 <= n:
                 if buf[end] == 2 and buf[end + 1] == 2 and buf[end + 2] == 2 and buf[end + 3] == 2:
@@ -173,7 +212,7 @@ def _split_nb(buf, words, a0, gaps, max_body, final):  # pragma: no cover - comp
             break
         garbage += 1
         p += 1
-    return starts[:t], lengths[:t], p, garbage, bad, gdrop, gdrop_bytes
+    return starts[:t], lengths[:t], p, garbage, bad, gdrop, gdrop_bytes, nonzero[:t]
 
 
 def _readonly(buf) -> np.ndarray:
@@ -185,7 +224,8 @@ def _readonly(buf) -> np.ndarray:
     return arr
 
 
-def split(buf, gaps=None, *, final: bool = True, max_body: int = MAX_BODY) -> Frames:
+def split(buf, gaps=None, *, final: bool = True, max_body: int = MAX_BODY,
+          nonzero_range: tuple[int, int, int] | None = None) -> Frames:
     """Find the CoLa-B telegrams in a byte buffer.
 
     Parameters
@@ -204,6 +244,11 @@ def split(buf, gaps=None, *, final: bool = True, max_body: int = MAX_BODY) -> Fr
     max_body
         Largest accepted body length; a larger length field is taken as a
         false STX.
+    nonzero_range
+        ``(length, lo, hi)``: for every telegram of body length ``length``,
+        also tell whether its bytes ``lo:hi`` (offsets from its STX, inside
+        the body) are not all 0, in ``Frames.nonzero`` (read in the same
+        pass as the checksum; e.g. whether a scan's DIST1 holds an echo).
 
     Returns
     -------
@@ -218,5 +263,9 @@ def split(buf, gaps=None, *, final: bool = True, max_body: int = MAX_BODY) -> Fr
     a0 = (-arr.ctypes.data) % 8 if arr.size else 0
     nw = max(0, (arr.size - a0) // 8)
     words = arr[a0:a0 + 8 * nw].view(np.uint64) if nw else np.zeros(0, np.uint64)
-    s, ln, p, garbage, bad, gd, gdb = _split_nb(arr, words, a0, g, max_body, final)
-    return Frames(s, ln, int(p), int(garbage), int(bad), int(gd), int(gdb))
+    olen, olo, ohi = (-1, 8, 8) if nonzero_range is None else (int(v) for v in nonzero_range)
+    if olen >= 0 and not 8 <= olo <= ohi <= 8 + olen:
+        raise ValueError(f"nonzero_range {nonzero_range} is not inside a body of {olen} bytes")
+    s, ln, p, garbage, bad, gd, gdb, nz = _split_nb(arr, words, a0, g, max_body, final,
+                                                    olen, olo, ohi)
+    return Frames(s, ln, int(p), int(garbage), int(bad), int(gd), int(gdb), nz)

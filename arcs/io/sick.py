@@ -700,6 +700,10 @@ class _ScanMapBuilder:
         self.tel_stream, self.tel_len, self.layout, self.echo = [], [], [], []
         self.layouts: dict[Layout, int] = {}
         self.fed = 0                      # stream bytes handed to the decoder so far
+        # (layout, (body length, lo, hi)): the framer tells for the telegrams
+        # of this length whether bytes lo:hi (DIST1 of the layout) hold a
+        # value, in the same reading as the checksum (cola.split nonzero_range)
+        self.hint: tuple | None = None
 
     def add_records(self, ends: np.ndarray, file_offs: np.ndarray) -> None:
         """Records of one block (``ends`` offsets in the block's data)."""
@@ -708,7 +712,9 @@ class _ScanMapBuilder:
             self.rec_file.append(np.asarray(file_offs, np.int64))
             self.fed += int(ends[-1])
 
-    def add_scans(self, tel_stream, lengths, lays, inv, groups, single) -> None:
+    def add_scans(self, tel_stream, lengths, lays, inv, groups, single, nonzero=None) -> None:
+        """Scans of one chunk; ``nonzero``: the framer's verdict on the hint's
+        byte range of each (see ``hint``), or None."""
         ids = np.array([self.layouts.setdefault(lay, len(self.layouts)) for lay in lays], np.int32)
         S = int(lengths.size)
         echo = np.zeros(S, bool)
@@ -717,9 +723,16 @@ class _ScanMapBuilder:
             k = next((k for k, c in enumerate(lay.channels) if c[0] == "DIST1"), None)
             if k is None or lay.channels[k][1] == 0 or not a.shape[0]:
                 continue
+            if nonzero is not None and self.hint is not None and lay == self.hint[0]:
+                # the same layout puts DIST1 at the same bytes: the framer's verdict
+                echo[sel] = nonzero[sel]
+                continue
             _, count, bits = lay.channels[k]
             p = f"c16_{k}_" if bits == 16 else f"c8_{k - len(lay.ch16)}_"
-            echo[sel] = _channel_nonzero(a, p + "values", count * (bits // 8))
+            nbytes = count * (bits // 8)
+            echo[sel] = _channel_nonzero(a, p + "values", nbytes)
+            off = lay.dtype.fields[p + "values"][1]
+            self.hint = (lay, (lay.dtype.itemsize - 9, off, off + nbytes))
         self.tel_stream.append(np.asarray(tel_stream, np.int64))
         self.tel_len.append(np.asarray(lengths, np.int64))
         self.layout.append(ids[inv] if S else np.zeros(0, np.int32))
@@ -840,7 +853,8 @@ class _Decoder:
         else:
             buf = cola._readonly(data)
         st = SickStats()
-        fr = cola.split(buf, gaps, final=final)
+        hint = None if self.scan_map is None else self.scan_map.hint
+        fr = cola.split(buf, gaps, final=final, nonzero_range=None if hint is None else hint[1])
         st.garbage_bytes = fr.garbage_bytes
         st.checksum_failures = fr.checksum_failures
         st.gap_dropped = fr.gap_dropped
@@ -897,6 +911,7 @@ class _Decoder:
         tel_index = (self.next_telegram + np.arange(t_all))[is_scan]
         self.next_telegram += t_all
         ss, ls = starts[is_scan], lengths[is_scan]
+        nzs = None if fr.nonzero is None else fr.nonzero[is_scan]
         S = int(ss.size)
         sig, err, where = _walk_nb(buf, ss, ls)
         if S and err.any():
@@ -915,6 +930,7 @@ class _Decoder:
             st.malformed = int(bad.sum())
             ok = ~bad
             ss, ls, sig, tel_index = ss[ok], ls[ok], sig[ok], tel_index[ok]
+            nzs = None if nzs is None else nzs[ok]
             S = int(ss.size)
         scan = self.next_scan + np.arange(S, dtype=np.int64)
         self.next_scan += S
@@ -960,7 +976,7 @@ class _Decoder:
             d = [c for c in lay.channels if c[0] == "DIST1"]
             n_beams[sel] = d[0][1] if d else 0
         if self.scan_map is not None:
-            self.scan_map.add_scans(self.base + ss, ls, lays, inv, groups, single)
+            self.scan_map.add_scans(self.base + ss, ls, lays, inv, groups, single, nzs)
         if self.index_only:
             return ScanIndex(self.sensor, scan, host, dev, tx, tc, sc, scan_freq, n_beams, st)
         if self.skip_empty and S:

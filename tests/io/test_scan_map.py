@@ -200,3 +200,29 @@ def test_map_read_equals_full_read_on_the_real_lms111(real_dir, tmp_path):
     idx, old, new = _read_both(path, 50)
     assert len(idx) == 175 and idx.stats.skipped
     _assert_same(old, new)
+
+
+@pytest.mark.parametrize("block", [3000, 20_000])
+def test_echo_from_the_framer_in_small_blocks(tmp_path, block):
+    """After its first block the index takes the echo verdict from the
+    framer's checksum reading: equal to the beams' own."""
+    data, _ = _stream(200, 9, empty_every=2)
+    path = _write(tmp_path / "b.rec", data, np.random.default_rng(block), bad_crc=(30,))
+    out: list = []
+    parts = list(sick._iter_decoded(path, block, index_only=True, map_out=out))
+    assert len(parts) > 3 and out[0].layouts
+    full = sick.read_sick(path)
+    np.testing.assert_array_equal(out[0].echo, (full.ranges_mm != 0).any(axis=1))
+
+
+def test_split_nonzero_range():
+    rng = np.random.default_rng(3)
+    bodies = [b"sSN LMDscandata " + bytes(rng.integers(0, 3, 40, dtype=np.uint8) * (i % 2))
+              for i in range(30)] + [b"sAN x" + bytes(7)]
+    buf = b"".join(cola.frame(b) for b in bodies)
+    f = cola.split(buf, nonzero_range=(56, 20, 47))
+    want = [any(b[12:39]) if len(b) == 56 else False for b in bodies]
+    assert f.nonzero.tolist() == want and any(want)
+    assert f.start.tolist() == cola.split(buf).start.tolist()
+    with pytest.raises(ValueError):
+        cola.split(buf, nonzero_range=(56, 4, 20))
