@@ -134,7 +134,7 @@ def _split_nb(buf, words, a0, gaps, max_body, final, olen, olo, ohi):  # pragma:
     ng = gaps.shape[0]
     starts = np.empty(n // 10 + 1, np.int64)
     lengths = np.empty(n // 10 + 1, np.int64)
-    nonzero = np.zeros(n // 10 + 1, np.bool_)
+    nonzero = np.empty(n // 10 + 1, np.bool_)
     t = 0
     garbage = 0
     bad = 0
@@ -182,6 +182,7 @@ def _split_nb(buf, words, a0, gaps, max_body, final, olen, olo, ohi):  # pragma:
             nonzero[t] = nz
         else:
             x = _xor_nb(buf, words, a0, p + 8, end - 1)
+            nonzero[t] = False
         if x != buf[end - 1]:
             if end + 4 <= n:
                 if buf[end] == 2 and buf[end + 1] == 2 and buf[end + 2] == 2 and buf[end + 3] == 2:
