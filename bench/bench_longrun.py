@@ -271,9 +271,12 @@ def run(quick: bool = False) -> None:
     rss_1h = r2["rss_mb"] + max(slope, 0.0) * (3600.0 - d2)
     print("\n  peak RSS: " + ", ".join(f"{r['rss_mb']:.0f} MB at {f['duration_s']:.0f} s" for f, r in rows)
           + f": {slope:.3f} MB per drive second between the last two")
-    print(f"  1-hour session: ~{rss_1h / 1024:.2f} GB peak RSS (LINEAR EXTRAPOLATION from "
-          f"{d1:.0f} s and {d2:.0f} s, not measured; target < {TARGET_RSS_GB:.0f} GB): "
-          f"{'meets' if rss_1h / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
+    if quick:
+        print("  (--quick: the short drives differ in what they hold, no 1-hour extrapolation)")
+    else:
+        print(f"  1-hour session: ~{rss_1h / 1024:.2f} GB peak RSS (LINEAR EXTRAPOLATION from "
+              f"{d1:.0f} s and {d2:.0f} s, not measured; target < {TARGET_RSS_GB:.0f} GB): "
+              f"{'meets' if rss_1h / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
     f10, r10 = next(((f, r) for f, r in rows if f["duration_s"] == 600.0), rows[-1])
     d10 = f10["duration_s"]
     base = None if quick else baseline_tree()
