@@ -10,7 +10,10 @@ the seed), so re-runs skip the generation.
 Each session is processed by ``arcs process SESSION --out DIR --no-pdf
 --no-report --force --quiet`` (no ``--points``) in a child process pinned to
 one core (``taskset -c 0``), after one warm-up run that fills numba's
-cache.  Measured: wall time, real-time factor (drive duration / wall time),
+cache, with the session's files read once before (page cache warm: the
+state of a machine that has just copied the survey off the vehicle).  The
+baseline (``ARCS_BENCH_BASELINE``, default the end of session 1) runs the
+600 s drive from its own checkout in the same run.  Measured: wall time, real-time factor (drive duration / wall time),
 peak RSS of that child (``os.wait4``), and the orchestrator's time per
 stage (``ProcessResult.timings``: the child wraps ``process_session`` and
 dumps them, as the CLI prints only the total; the stage clock is switched
@@ -157,9 +160,21 @@ def baseline_tree() -> Path | None:
     return tree
 
 
+def _warm_cache(sess: Path) -> None:
+    """Read the session's files once, so that every timed run starts from the
+    same state (in the page cache) whatever ran before it."""
+    for f in sess.iterdir():
+        if f.is_file():
+            with open(f, "rb") as fh:
+                while fh.read(1 << 24):
+                    pass
+
+
 def process(sess: Path, code: Path | None = None, tag: str = "") -> dict:
-    """Run ``arcs process`` on one core; wall time, peak RSS, stage timings.
-    ``code``: another checkout of arcs to run instead (the baseline)."""
+    """Run ``arcs process`` on one core (session files in the page cache);
+    wall time, peak RSS, stage timings.  ``code``: another checkout of arcs
+    to run instead (the baseline)."""
+    _warm_cache(sess)
     out = CACHE / "out" / (sess.name + tag)
     out.mkdir(parents=True, exist_ok=True)
     tfile = out / "bench_timings.json"
@@ -171,7 +186,8 @@ def process(sess: Path, code: Path | None = None, tag: str = "") -> dict:
     if code is not None:
         env["PYTHONPATH"] = str(code)
     t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, cwd=ROOT, env=env)
+    # (python -c puts the working folder first on sys.path: the baseline runs from its own)
+    p = subprocess.Popen(cmd, cwd=code or ROOT, env=env)
     # guard the shared machine: stop the child when its RSS passes the limit
     killed = []
     done = threading.Event()
