@@ -320,15 +320,7 @@ def _nearest_one(xs, x, guess):
             i += 1
             steps += 1
         if steps >= 64:                    # far: binary search
-            lo_i = 0
-            hi_i = n
-            while lo_i < hi_i:
-                mid = (lo_i + hi_i) >> 1
-                if xs[mid] < x:
-                    lo_i = mid + 1
-                else:
-                    hi_i = mid
-            i = lo_i
+            i = np.searchsorted(xs, x)
     pos = i
     i = min(max(i, 1), max(n - 1, 1))
     lo = min(max(i - 1, 0), n - 1)
@@ -346,24 +338,29 @@ def _nearest_row(xs, q):
     return out
 
 
+@njit(cache=True, inline="always")
+def _lane_at(xs, bounds, x, v, g):
+    """Lane number at one place (see _lane_kernel), its cross-section and
+    the next search start: (lane, row, g)."""
+    r, g = _nearest_one(xs, x, g)
+    cnt = 0
+    nb = 0
+    for k in range(bounds.shape[1]):
+        b = bounds[r, k]
+        if b == b:
+            nb += 1
+            if b >= v:
+                cnt += 1
+    return (cnt if (cnt >= 1 and cnt <= nb - 1) else 0), r, g
+
+
 @njit(cache=True)
 def _lane_only_kernel(xs, bounds, sh, v):
     """_lane_kernel's lane numbers only (int8; no border)."""
-    n = v.size
-    L = bounds.shape[1]
-    lane = np.zeros(n, np.int8)
+    lane = np.zeros(v.size, np.int8)
     g = 0
-    for i in range(n):
-        r, g = _nearest_one(xs, sh[i], g)
-        cnt = 0
-        nb = 0
-        for k in range(L):
-            b = bounds[r, k]
-            if b == b:
-                nb += 1
-                if b >= v[i]:
-                    cnt += 1
-        lane[i] = cnt if (cnt >= 1 and cnt <= nb - 1) else 0
+    for i in range(v.size):
+        lane[i], _r, g = _lane_at(xs, bounds, sh[i], v[i], g)
     return lane
 
 
@@ -371,23 +368,12 @@ def _lane_only_kernel(xs, bounds, sh, v):
 def _lane_kernel(xs, bounds, sh, v):
     """LaneModel.lane_of per place: in the nearest cross-section, the
     number of boundaries left of (>=) it, when it lies between the
-    outermost two."""
-    n = v.size
-    L = bounds.shape[1]
-    lane = np.zeros(n, np.int64)
-    left = np.empty(n)
+    outermost two; and that section's left border."""
+    lane = np.zeros(v.size, np.int64)
+    left = np.empty(v.size)
     g = 0
-    for i in range(n):
-        r, g = _nearest_one(xs, sh[i], g)
-        cnt = 0
-        nb = 0
-        for k in range(L):
-            b = bounds[r, k]
-            if b == b:
-                nb += 1
-                if b >= v[i]:
-                    cnt += 1
-        lane[i] = cnt if (cnt >= 1 and cnt <= nb - 1) else 0
+    for i in range(v.size):
+        lane[i], r, g = _lane_at(xs, bounds, sh[i], v[i], g)
         left[i] = bounds[r, 0]
     return lane, left
 

@@ -165,15 +165,7 @@ def _near_buckets(starts, b0, width, order, xs, centres, reach, out):
     for t in range(n):
         j = out[t]
         x = xs[j]
-        # nearest centre: centres sorted, x not sorted; binary search
-        lo = 0
-        hi = centres.size
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if centres[mid] < x:
-                lo = mid + 1
-            else:
-                hi = mid
+        lo = np.searchsorted(centres, x)    # the nearest centres are lo - 1 and lo
         ok = False
         if lo < centres.size and abs(centres[lo] - x) <= reach:
             ok = True

@@ -119,3 +119,29 @@ def test_medians_match_pandas():
     k, m = group_median(vals, keys)
     assert np.array_equal(k, ref.index.to_numpy())
     assert np.array_equal(m, ref.to_numpy(), equal_nan=True)
+
+
+def test_lane_lookup_matches_numpy_reference():
+    """The compiled lookup (nearest cross-section by walk or search, lane
+    count) gives what the plain numpy formulation gives, NaN places included."""
+    from arcs.pipeline.lanes import LaneModel
+
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 5, 1000):
+        xs = np.sort(rng.random(n) * 100)
+        q = np.r_[rng.random(3000) * 120 - 10, xs, np.nan, xs[0], np.sort(rng.random(2000) * 100)]
+        bounds = np.c_[np.full(n, 3.0), np.full(n, 0.0), np.full(n, -3.5),
+                       np.where(rng.random(n) < 0.5, -7.0, np.nan)]
+        lm = LaneModel(xs, bounds, np.zeros((n, 0)), None, None)
+        i = np.clip(np.searchsorted(xs, q), 1, max(n - 1, 1))
+        lo, hi = np.clip(i - 1, 0, n - 1), np.clip(i, 0, n - 1)
+        ref = np.where(np.abs(xs[hi] - q) < np.abs(xs[lo] - q), hi, lo)
+        v = rng.normal(0, 4, q.size)
+        b = bounds[ref]
+        cnt = np.sum(b >= v[:, None], axis=1)
+        lane_ref = np.where((cnt >= 1) & (cnt <= np.isfinite(b).sum(axis=1) - 1), cnt, 0)
+        lane, left = lm.lane_of(q, v)
+        assert np.array_equal(lm.row(q), ref)
+        assert np.array_equal(lane, lane_ref)
+        assert np.array_equal(left, b[:, 0])
+        assert np.array_equal(lm.lane_only(q, v), lane_ref)
