@@ -157,32 +157,39 @@ class PathFrame:
 # array arguments costs ~10x here.
 
 @njit(cache=True, inline="always")
+def _node(xp, s, j):
+    """Where chainage ``s`` lies on the path, from the previous point's
+    segment ``j``: (k, dd, inside, j) with the interpolation node k (the
+    segment inside the path, else the end held: the tangent held and the
+    position extrapolated along it) and dd = s - xp[k].  NaN stays NaN."""
+    n = xp.size
+    if s < xp[0]:
+        return 0, s - xp[0], False, j
+    if s >= xp[n - 1]:              # at or past the end (dd = 0 at the end: P exactly)
+        return n - 1, s - xp[n - 1], False, j
+    j = min(max(j, 0), n - 2)
+    while xp[j] > s:
+        j -= 1
+    while xp[j + 1] <= s:
+        j += 1
+    return j, s - xp[j], True, j
+
+
+@njit(cache=True, inline="always")
 def _p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j, iters):
     """One point of PathFrame.project from the guess ``s`` and the path
     segment ``j`` of the previous point: (s, j)."""
-    n = xp.size
     for _ in range(iters):
-        if s < xp[0]:               # before the path: tangent held, position extrapolated
-            dd = s - xp[0]
-            t0, t1, t2 = T[0, 0], T[0, 1], T[0, 2]
-            p0, p1, p2 = P[0, 0] + dd * t0, P[0, 1] + dd * t1, P[0, 2] + dd * t2
-        elif s >= xp[n - 1]:        # at or past the end (dd = 0 at the end: P exactly)
-            dd = s - xp[n - 1]
-            t0, t1, t2 = T[n - 1, 0], T[n - 1, 1], T[n - 1, 2]
-            p0, p1, p2 = P[n - 1, 0] + dd * t0, P[n - 1, 1] + dd * t1, P[n - 1, 2] + dd * t2
-        else:                       # inside (or NaN: stays NaN)
-            j = min(max(j, 0), n - 2)
-            while xp[j] > s:
-                j -= 1
-            while xp[j + 1] <= s:
-                j += 1
-            dd = s - xp[j]
-            t0 = Tsl[j, 0] * dd + T[j, 0]
-            t1 = Tsl[j, 1] * dd + T[j, 1]
-            t2 = Tsl[j, 2] * dd + T[j, 2]
-            p0 = Psl[j, 0] * dd + P[j, 0]
-            p1 = Psl[j, 1] * dd + P[j, 1]
-            p2 = Psl[j, 2] * dd + P[j, 2]
+        k, dd, inside, j = _node(xp, s, j)
+        if inside:
+            t0 = Tsl[k, 0] * dd + T[k, 0]
+            t1 = Tsl[k, 1] * dd + T[k, 1]
+            t2 = Tsl[k, 2] * dd + T[k, 2]
+            q = Psl
+        else:
+            t0, t1, t2 = T[k, 0], T[k, 1], T[k, 2]
+            q = T
+        p0, p1, p2 = P[k, 0] + dd * q[k, 0], P[k, 1] + dd * q[k, 1], P[k, 2] + dd * q[k, 2]
         nrm = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         d = (x0 - p0) * (t0 / nrm)
         d += (x1 - p1) * (t1 / nrm)
@@ -195,31 +202,17 @@ def _p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j, iters):
 def _ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters):
     """One point of PathFrame.project_h from the guess ``s`` and the path
     segment ``j`` of the previous point: (sh, v, h, j)."""
-    n = xp.size
     out_s = out_v = out_h = np.nan
     for it in range(iters + 1):
-        if s < xp[0]:
-            dd = s - xp[0]
-            t0, t1 = Th[0, 0], Th[0, 1]
-            p0, p1, p2 = P[0, 0] + dd * T[0, 0], P[0, 1] + dd * T[0, 1], P[0, 2] + dd * T[0, 2]
-        elif s >= xp[n - 1]:
-            dd = s - xp[n - 1]
-            t0, t1 = Th[n - 1, 0], Th[n - 1, 1]
-            p0 = P[n - 1, 0] + dd * T[n - 1, 0]
-            p1 = P[n - 1, 1] + dd * T[n - 1, 1]
-            p2 = P[n - 1, 2] + dd * T[n - 1, 2]
+        k, dd, inside, j = _node(xp, s, j)
+        if inside:
+            t0 = Thsl[k, 0] * dd + Th[k, 0]
+            t1 = Thsl[k, 1] * dd + Th[k, 1]
+            q = Psl
         else:
-            j = min(max(j, 0), n - 2)
-            while xp[j] > s:
-                j -= 1
-            while xp[j + 1] <= s:
-                j += 1
-            dd = s - xp[j]
-            t0 = Thsl[j, 0] * dd + Th[j, 0]
-            t1 = Thsl[j, 1] * dd + Th[j, 1]
-            p0 = Psl[j, 0] * dd + P[j, 0]
-            p1 = Psl[j, 1] * dd + P[j, 1]
-            p2 = Psl[j, 2] * dd + P[j, 2]
+            t0, t1 = Th[k, 0], Th[k, 1]
+            q = T
+        p0, p1, p2 = P[k, 0] + dd * q[k, 0], P[k, 1] + dd * q[k, 1], P[k, 2] + dd * q[k, 2]
         nrm = np.sqrt(t0 * t0 + t1 * t1)
         t0 = t0 / nrm
         t1 = t1 / nrm
