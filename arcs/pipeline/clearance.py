@@ -104,12 +104,10 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
     Writes the overhead beams' flat indices to ``o_flat[:n_all]`` (with
     ``o_core`` telling the core ones) and the core ones' coordinates to
     ``o_*[:n_core]``.  Returns (n_all, n_core)."""
-    n_path = xp.size
     nb = usable.size
     n_all = 0
     n_core = 0
     j = 0
-    j3 = 0
     prev = np.nan
     last_row = -1
     last_sh = np.nan
@@ -118,8 +116,7 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
             continue
         r = f // B
         s = scan_s[r]
-        if not abs(s - prev) < 1.0:          # a new guess far away: search it
-            j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n_path - 2)
+        j = _road._seek(xp, s, prev, j)
         prev = s
         x0, x1, x2 = xyz[f, 0], xyz[f, 1], xyz[f, 2]
         # the previous beam of the same scan lies a few mm along from this
@@ -142,17 +139,10 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
             continue
         # contract chainage: the 3D section through the point lies h * T_z
         # along from its vertical section (X - P(sh) = v n + h z, n normal
-        # to T); from there the Newton-like steps of PathFrame.project
-        # converge at once (to well below a micrometre after one)
-        if sh >= xp[0] and sh < xp[n_path - 1]:
-            j3 = min(max(j, 0), n_path - 2)
-            while xp[j3] > sh:
-                j3 -= 1
-            while xp[j3 + 1] <= sh:
-                j3 += 1
-            tz = Tsl[j3, 2] * (sh - xp[j3]) + T[j3, 2]
-        else:
-            tz = T[0, 2] if sh < xp[0] else T[n_path - 1, 2]
+        # to T); from there the steps of PathFrame.project converge fast
+        # (4 um after two, against three from the scan's section)
+        k3, dd3, inside3, j3 = _road._node(xp, sh, j)
+        tz = Tsl[k3, 2] * dd3 + T[k3, 2] if inside3 else T[k3, 2]
         s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, sh + h * tz, j3, iters_3d)
         o_sh[n_core] = sh
         o_ds[n_core] = s3 - sh

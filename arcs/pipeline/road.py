@@ -227,19 +227,26 @@ def _ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters):
     return out_s, out_v, out_h, j
 
 
+@njit(cache=True, inline="always")
+def _seek(xp, s, s_prev, j):
+    """The path segment to start a point's walk from: the previous point's
+    ``j`` when its guess ``s_prev`` lay within a metre, else searched."""
+    if not abs(s - s_prev) < 1.0:
+        j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), xp.size - 2)
+    return j
+
+
 @njit(cache=True)
 def _project_3d(xp, P, T, Psl, Tsl, xyz, sel, s0, iters):
     """PathFrame.project, point by point (see the comment above); point i
     is row ``sel[i]`` of ``xyz``."""
     m = sel.size
-    n = xp.size
     out = np.empty(m)
     j = 0
     for i in range(m):
         k = sel[i]
         s = s0[i]
-        if i == 0 or not abs(s - s0[i - 1]) < 1.0:     # a new guess far away: search it
-            j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n - 2)
+        j = _seek(xp, s, s0[i - 1] if i > 0 else np.nan, j)
         out[i], j = _p3_one(xp, P, T, Psl, Tsl, xyz[k, 0], xyz[k, 1], xyz[k, 2], s, j, iters)
     return out
 
@@ -249,7 +256,6 @@ def _project_h(xp, P, T, Th, Psl, Thsl, xyz, sel, s0, iters):
     """PathFrame.project_h, point by point (see the comment above); point i
     is row ``sel[i]`` of ``xyz``."""
     m = sel.size
-    n = xp.size
     out_s = np.empty(m)
     out_v = np.empty(m)
     out_h = np.empty(m)
@@ -257,8 +263,7 @@ def _project_h(xp, P, T, Th, Psl, Thsl, xyz, sel, s0, iters):
     for i in range(m):
         k = sel[i]
         s = s0[i]
-        if i == 0 or not abs(s - s0[i - 1]) < 1.0:     # a new guess far away: search it
-            j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), n - 2)
+        j = _seek(xp, s, s0[i - 1] if i > 0 else np.nan, j)
         out_s[i], out_v[i], out_h[i], j = _ph_one(xp, P, T, Th, Psl, Thsl, xyz[k, 0], xyz[k, 1],
                                                   xyz[k, 2], s, j, iters)
     return out_s, out_v, out_h
@@ -271,7 +276,7 @@ def cloud_path_coords(frame: PathFrame, cloud: SensorCloud, with_s: bool = True)
     ----------
     with_s : bool
         Also the contract chainage ``s`` of every beam; without it ``s`` is
-        None (:func:`cloud_path_s` gives it for the beams that need it).
+        None.
 
     Returns
     -------
@@ -326,13 +331,6 @@ def _scan_s(frame: PathFrame, cloud: SensorCloud):
     """Chainage of each scan's cross-section (the Newton guess of its beams)."""
     t0 = cloud.t[:, 0] if cloud.t.ndim == 2 else cloud.t
     return frame.project(cloud.origin, frame.chainage_at(t0))
-
-
-def cloud_path_s(frame: PathFrame, cloud: SensorCloud, mask):
-    """Contract chainage ``s`` of the beams ``mask`` (S, B) of a cloud, (n,):
-    the same numbers as ``cloud_path_coords(...)[0][mask]``."""
-    ii = np.nonzero(mask)[0]
-    return frame.project(cloud.xyz[mask], _scan_s(frame, cloud)[ii])
 
 
 class RoadFit:
