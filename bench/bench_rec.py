@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import struct
 import tempfile
-import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,13 +140,10 @@ def _write(path: Path, data: bytes, nrec: int, hz: float) -> None:
 
 
 def _best(fn, repeat: int) -> tuple[float, float]:
-    cpu, wall = float("inf"), float("inf")
-    for _ in range(repeat):
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn()
-        cpu = min(cpu, time.process_time() - c0)
-        wall = min(wall, time.perf_counter() - w0)
-    return cpu, wall
+    """bench_decode's best (CPU s, wall s) of ``repeat`` calls."""
+    from bench.bench_decode import _best as best
+
+    return best(fn, repeat)
 
 
 def _read_sick_with(reader):
