@@ -91,7 +91,7 @@ DEFAULTS = dict(
 
 
 @njit(cache=True)
-def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
+def _overhead_kernel(tab, xyz, usable, B, scan_s, core,
                      coef, left, right, h_min, h_max, margin, iters_h, iters_3d,
                      o_flat, o_core, o_sh, o_ds, o_v, o_h, o_hq):
     """The overhead points of a cloud in one pass over its usable beams:
@@ -116,15 +116,15 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
             continue
         r = f // B
         s = scan_s[r]
-        j = _road._seek(xp, s, prev, j)
+        j = _road._seek(tab, s, prev, j)
         prev = s
         x0, x1, x2 = xyz[f, 0], xyz[f, 1], xyz[f, 2]
         # the previous beam of the same scan lies a few mm along from this
         # one: its section is a far closer start than the scan's
         if r == last_row and last_sh == last_sh:
-            sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, last_sh, j, iters_h - 1)
+            sh, v, h, j = _road._ph_one(tab, x0, x1, x2, last_sh, j, iters_h - 1)
         else:
-            sh, v, h, j = _road._ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters_h)
+            sh, v, h, j = _road._ph_one(tab, x0, x1, x2, s, j, iters_h)
         last_row = r
         last_sh = sh
         if not np.isfinite(h):
@@ -141,9 +141,8 @@ def _overhead_kernel(xp, P, T, Th, Psl, Tsl, Thsl, xyz, usable, B, scan_s, core,
         # along from its vertical section (X - P(sh) = v n + h z, n normal
         # to T); from there the steps of PathFrame.project converge fast
         # (4 um after two, against three from the scan's section)
-        k3, dd3, inside3, j3 = _road._node(xp, sh, j)
-        tz = Tsl[k3, 2] * dd3 + T[k3, 2] if inside3 else T[k3, 2]
-        s3, j3 = _road._p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, sh + h * tz, j3, iters_3d)
+        k3, dd3, inside3, j3 = _road._node(tab, sh, j)
+        s3, j3 = _road._p3_one(tab, x0, x1, x2, sh + h * _road._tz(tab, k3, dd3, inside3), j3, iters_3d)
         o_sh[n_core] = sh
         o_ds[n_core] = s3 - sh
         o_v[n_core] = v
@@ -669,7 +668,7 @@ class Analyser:
                 b = self._buffers(n_use)
                 xyz = np.ascontiguousarray(c.xyz, float).reshape(-1, 3)
                 n_all, n_rec = _overhead_kernel(
-                    fr.s, fr.p, fr.T, fr.Th, fr._sl_p, fr._sl_T, fr._sl_Th, xyz, usable,
+                    fr.tab, xyz, usable,
                     c.shape[1], _road._scan_s(fr, c), np.ascontiguousarray(ccore),
                     r_coef, r_left, r_right, float(o["h_min_m"]), float(o["h_max_m"]), float(m), 3, 2,
                     b["flat"], b["core"], b["sh"], b["ds"], b["v"], b["h"], b["hq"])

@@ -301,52 +301,64 @@ def _back_start(sc_s, vis, a, die_m):
     return i0
 
 
-@njit(cache=True)
-def _nearest_one(xs, x, guess):
-    """Index of the cross-section chainage in ``xs`` (time order, mostly
-    increasing) nearest to ``x``; of two equally near the lower.  The
+# The per-place helpers read one table, the cross-section chainages in
+# column 0 and (for lanes) the boundaries after them: every array handed to
+# a helper costs a reference-count increment and decrement per call.
+
+@njit(cache=True, inline="always")
+def _nearest_one(tab, x, guess):
+    """Index of the cross-section chainage in ``tab[:, 0]`` (time order,
+    mostly increasing) nearest to ``x``; of two equally near the lower.  The
     np.searchsorted position is walked to from ``guess`` (queries along
     the drive come nearly sorted), or searched when far."""
-    n = xs.size
+    n = tab.shape[0]
     if x != x:                             # NaN sorts last
         i = n
     else:
         i = min(max(guess, 0), n)
         steps = 0
-        while i > 0 and xs[i - 1] >= x and steps < 64:
+        while i > 0 and tab[i - 1, 0] >= x and steps < 64:
             i -= 1
             steps += 1
-        while i < n and xs[i] < x and steps < 64:
+        while i < n and tab[i, 0] < x and steps < 64:
             i += 1
             steps += 1
-        if steps >= 64:                    # far: binary search
-            i = np.searchsorted(xs, x)
+        if steps >= 64:                    # far: binary search (np.searchsorted, side='left')
+            lo = 0
+            hi = n
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if tab[mid, 0] < x:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            i = lo
     pos = i
     i = min(max(i, 1), max(n - 1, 1))
     lo = min(max(i - 1, 0), n - 1)
     hi = min(max(i, 0), n - 1)
-    return (hi if abs(xs[hi] - x) < abs(xs[lo] - x) else lo), pos
+    return (hi if abs(tab[hi, 0] - x) < abs(tab[lo, 0] - x) else lo), pos
 
 
 @njit(cache=True)
-def _nearest_row(xs, q):
+def _nearest_row(tab, q):
     """_nearest_one for every query."""
     out = np.empty(q.size, np.int64)
     g = 0
     for k in range(q.size):
-        out[k], g = _nearest_one(xs, q[k], g)
+        out[k], g = _nearest_one(tab, q[k], g)
     return out
 
 
 @njit(cache=True, inline="always")
-def _lane_at(xs, bounds, x, v, g):
+def _lane_at(tab, x, v, g):
     """Lane number at one place (see _lane_kernel), its cross-section and
-    the next search start: (lane, row, g)."""
-    r, g = _nearest_one(xs, x, g)
+    the next search start: (lane, row, g).  ``tab`` is LaneModel.table."""
+    r, g = _nearest_one(tab, x, g)
     cnt = 0
     nb = 0
-    for k in range(bounds.shape[1]):
-        b = bounds[r, k]
+    for k in range(1, tab.shape[1]):
+        b = tab[r, k]
         if b == b:
             nb += 1
             if b >= v:
@@ -355,17 +367,17 @@ def _lane_at(xs, bounds, x, v, g):
 
 
 @njit(cache=True)
-def _lane_only_kernel(xs, bounds, sh, v):
+def _lane_only_kernel(tab, sh, v):
     """_lane_kernel's lane numbers only (int8; no border)."""
     lane = np.zeros(v.size, np.int8)
     g = 0
     for i in range(v.size):
-        lane[i], _r, g = _lane_at(xs, bounds, sh[i], v[i], g)
+        lane[i], _r, g = _lane_at(tab, sh[i], v[i], g)
     return lane
 
 
 @njit(cache=True)
-def _lane_kernel(xs, bounds, sh, v):
+def _lane_kernel(tab, sh, v):
     """LaneModel.lane_of per place: in the nearest cross-section, the
     number of boundaries left of (>=) it, when it lies between the
     outermost two; and that section's left border."""
@@ -373,8 +385,8 @@ def _lane_kernel(xs, bounds, sh, v):
     left = np.empty(v.size)
     g = 0
     for i in range(v.size):
-        lane[i], r, g = _lane_at(xs, bounds, sh[i], v[i], g)
-        left[i] = bounds[r, 0]
+        lane[i], r, g = _lane_at(tab, sh[i], v[i], g)
+        left[i] = tab[r, 1]
     return lane, left
 
 
@@ -411,7 +423,7 @@ class LaneModel:
     def row(self, sh):
         """Index of the cross-section nearest to chainages ``sh``."""
         sh = np.asarray(sh, float)
-        return _nearest_row(np.ascontiguousarray(self.sh, float),
+        return _nearest_row(np.ascontiguousarray(self.sh, float).reshape(-1, 1),
                             np.ascontiguousarray(sh).reshape(-1)).reshape(sh.shape)
 
     def lane_of(self, sh, v):
@@ -429,8 +441,7 @@ class LaneModel:
         shape = np.broadcast(sh, v).shape
         vv = np.broadcast_to(v, shape)
         vv = np.ascontiguousarray(vv if vv.dtype in (np.float32, np.float64) else vv.astype(float))
-        lane, left = _lane_kernel(np.ascontiguousarray(self.sh, float),
-                                  np.ascontiguousarray(self.bounds, float),
+        lane, left = _lane_kernel(self.table(),
                                   np.ascontiguousarray(np.broadcast_to(sh, shape), float).reshape(-1),
                                   vv.reshape(-1))
         return lane.reshape(shape), left.reshape(shape)
@@ -443,8 +454,16 @@ class LaneModel:
         if self.sh.size == 0:
             return np.zeros(v.shape, np.int8)
         v = np.ascontiguousarray(v if v.dtype in (np.float32, np.float64) else v.astype(float))
-        return _lane_only_kernel(np.ascontiguousarray(self.sh, float),
-                                 np.ascontiguousarray(self.bounds, float), sh, v)
+        return _lane_only_kernel(self.table(), sh, v)
+
+    def table(self):
+        """Cross-section chainages and boundaries side by side, (n, 1 + L + 2)
+        (what the compiled lookups read; built once)."""
+        t = getattr(self, "_table", None)
+        if t is None or t.shape[0] != self.sh.size:
+            t = self._table = np.ascontiguousarray(np.c_[np.asarray(self.sh, float).reshape(-1, 1),
+                                                         np.asarray(self.bounds, float)])
+        return t
 
     def offsets(self):
         """Boundaries as offsets from the left border (m, rightwards +)."""

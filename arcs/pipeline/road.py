@@ -66,6 +66,7 @@ class PathFrame:
         self._sl_p = np.diff(self.p, axis=0) / ds
         self._sl_T = np.diff(self.T, axis=0) / ds
         self._sl_Th = np.ascontiguousarray(np.diff(self.Th, axis=0) / ds)
+        self.tab = _path_table(self.s, self.p, self.T, self.Th, self._sl_p, self._sl_T, self._sl_Th)
 
     # -- interpolation ------------------------------------------------------
     def _interp(self, s, arr):
@@ -123,7 +124,7 @@ class PathFrame:
         place, not copied), and ``s0`` is per selected point.
         """
         flat, sel, s0, shape = self._points(xyz, s0, sel)
-        s = _project_3d(self.s, self.p, self.T, self._sl_p, self._sl_T, flat, sel, s0, iters)
+        s = _project_3d(self.tab, flat, sel, s0, iters)
         return s.reshape(shape)
 
     def project_h(self, xyz, s0, iters: int = 3, sel=None):
@@ -131,8 +132,7 @@ class PathFrame:
         lateral ``v`` (m, left positive) and height ``h`` above the path (m);
         ``sel`` as in :meth:`project`."""
         flat, sel, s0, shape = self._points(xyz, s0, sel)
-        s, v, h = _project_h(self.s, self.p, self.T, self.Th, self._sl_p, self._sl_Th, flat, sel,
-                             s0, iters)
+        s, v, h = _project_h(self.tab, flat, sel, s0, iters)
         return s.reshape(shape), v.reshape(shape), h.reshape(shape)
 
     def to_survey(self, sh, v, h=0.0):
@@ -153,43 +153,69 @@ class PathFrame:
 # by a short walk from the previous point's instead of a binary search over the whole
 # trajectory per component and Newton step, and no (N, 3) temporaries.  Only
 # the dot product's summation order differs from np.einsum (1 ulp of s).
-# The per-point helpers are inlined (inline='always'): a plain call with
-# array arguments costs ~10x here.
+# The per-point helpers are inlined (inline='always') and read the path from
+# one table (PathFrame.tab): every array handed to a helper costs a
+# reference-count increment and decrement per call, which with the seven
+# path arrays cost ~8x the arithmetic.
+
+# columns of PathFrame.tab: chainage, position, tangent, horizontal tangent,
+# and np.interp's slopes of the last three per segment (the last row's
+# slopes repeat the row before: never read, a point at or past the end holds
+# the tangent)
+_S, _P, _T, _TH, _PSL, _TSL, _THSL = 0, 1, 4, 7, 9, 12, 15
+_TAB_COLS = 17
+
+
+def _path_table(s, p, T, Th, sl_p, sl_T, sl_Th):
+    """PathFrame.tab from its arrays (n rows, slopes padded to n)."""
+    n = s.size
+    tab = np.empty((n, _TAB_COLS))
+    tab[:, _S] = s
+    tab[:, _P:_P + 3] = p
+    tab[:, _T:_T + 3] = T
+    tab[:, _TH:_TH + 2] = Th
+    for c, sl, w in ((_PSL, sl_p, 3), (_TSL, sl_T, 3), (_THSL, sl_Th, 2)):
+        tab[:n - 1, c:c + w] = sl
+        tab[n - 1, c:c + w] = sl[-1]
+    return tab
+
 
 @njit(cache=True, inline="always")
-def _node(xp, s, j):
+def _node(tab, s, j):
     """Where chainage ``s`` lies on the path, from the previous point's
     segment ``j``: (k, dd, inside, j) with the interpolation node k (the
     segment inside the path, else the end held: the tangent held and the
     position extrapolated along it) and dd = s - xp[k].  NaN stays NaN."""
-    n = xp.size
-    if s < xp[0]:
-        return 0, s - xp[0], False, j
-    if s >= xp[n - 1]:              # at or past the end (dd = 0 at the end: P exactly)
-        return n - 1, s - xp[n - 1], False, j
+    n = tab.shape[0]
+    if s < tab[0, 0]:
+        return 0, s - tab[0, 0], False, j
+    if s >= tab[n - 1, 0]:          # at or past the end (dd = 0 at the end: P exactly)
+        return n - 1, s - tab[n - 1, 0], False, j
     j = min(max(j, 0), n - 2)
-    while xp[j] > s:
+    while tab[j, 0] > s:
         j -= 1
-    while xp[j + 1] <= s:
+    while tab[j + 1, 0] <= s:
         j += 1
-    return j, s - xp[j], True, j
+    return j, s - tab[j, 0], True, j
 
 
 @njit(cache=True, inline="always")
-def _p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j, iters):
+def _p3_one(tab, x0, x1, x2, s, j, iters):
     """One point of PathFrame.project from the guess ``s`` and the path
     segment ``j`` of the previous point: (s, j)."""
     for _ in range(iters):
-        k, dd, inside, j = _node(xp, s, j)
+        k, dd, inside, j = _node(tab, s, j)
         if inside:
-            t0 = Tsl[k, 0] * dd + T[k, 0]
-            t1 = Tsl[k, 1] * dd + T[k, 1]
-            t2 = Tsl[k, 2] * dd + T[k, 2]
-            q = Psl
+            t0 = tab[k, _TSL] * dd + tab[k, _T]
+            t1 = tab[k, _TSL + 1] * dd + tab[k, _T + 1]
+            t2 = tab[k, _TSL + 2] * dd + tab[k, _T + 2]
+            q = _PSL
         else:
-            t0, t1, t2 = T[k, 0], T[k, 1], T[k, 2]
-            q = T
-        p0, p1, p2 = P[k, 0] + dd * q[k, 0], P[k, 1] + dd * q[k, 1], P[k, 2] + dd * q[k, 2]
+            t0, t1, t2 = tab[k, _T], tab[k, _T + 1], tab[k, _T + 2]
+            q = _T
+        p0 = tab[k, _P] + dd * tab[k, q]
+        p1 = tab[k, _P + 1] + dd * tab[k, q + 1]
+        p2 = tab[k, _P + 2] + dd * tab[k, q + 2]
         nrm = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         d = (x0 - p0) * (t0 / nrm)
         d += (x1 - p1) * (t1 / nrm)
@@ -199,20 +225,22 @@ def _p3_one(xp, P, T, Psl, Tsl, x0, x1, x2, s, j, iters):
 
 
 @njit(cache=True, inline="always")
-def _ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters):
+def _ph_one(tab, x0, x1, x2, s, j, iters):
     """One point of PathFrame.project_h from the guess ``s`` and the path
     segment ``j`` of the previous point: (sh, v, h, j)."""
     out_s = out_v = out_h = np.nan
     for it in range(iters + 1):
-        k, dd, inside, j = _node(xp, s, j)
+        k, dd, inside, j = _node(tab, s, j)
         if inside:
-            t0 = Thsl[k, 0] * dd + Th[k, 0]
-            t1 = Thsl[k, 1] * dd + Th[k, 1]
-            q = Psl
+            t0 = tab[k, _THSL] * dd + tab[k, _TH]
+            t1 = tab[k, _THSL + 1] * dd + tab[k, _TH + 1]
+            q = _PSL
         else:
-            t0, t1 = Th[k, 0], Th[k, 1]
-            q = T
-        p0, p1, p2 = P[k, 0] + dd * q[k, 0], P[k, 1] + dd * q[k, 1], P[k, 2] + dd * q[k, 2]
+            t0, t1 = tab[k, _TH], tab[k, _TH + 1]
+            q = _T
+        p0 = tab[k, _P] + dd * tab[k, q]
+        p1 = tab[k, _P + 1] + dd * tab[k, q + 1]
+        p2 = tab[k, _P + 2] + dd * tab[k, q + 2]
         nrm = np.sqrt(t0 * t0 + t1 * t1)
         t0 = t0 / nrm
         t1 = t1 / nrm
@@ -228,16 +256,33 @@ def _ph_one(xp, P, T, Th, Psl, Thsl, x0, x1, x2, s, j, iters):
 
 
 @njit(cache=True, inline="always")
-def _seek(xp, s, s_prev, j):
+def _tz(tab, k, dd, inside):
+    """Vertical component of the (unnormalised) 3D tangent at a node."""
+    return tab[k, _TSL + 2] * dd + tab[k, _T + 2] if inside else tab[k, _T + 2]
+
+
+@njit(cache=True, inline="always")
+def _seek(tab, s, s_prev, j):
     """The path segment to start a point's walk from: the previous point's
-    ``j`` when its guess ``s_prev`` lay within a metre, else searched."""
+    ``j`` when its guess ``s_prev`` lay within a metre, else searched
+    (np.searchsorted(xp, s, side='right') - 1, kept inside the path)."""
     if not abs(s - s_prev) < 1.0:
-        j = min(max(np.searchsorted(xp, s, side="right") - 1, 0), xp.size - 2)
+        lo = 0
+        hi = tab.shape[0]
+        while lo < hi:              # first row with chainage > s (NaN: the end)
+            mid = (lo + hi) // 2
+            if tab[mid, 0] <= s:
+                lo = mid + 1
+            else:
+                hi = mid
+        if s != s:
+            lo = tab.shape[0]
+        j = min(max(lo - 1, 0), tab.shape[0] - 2)
     return j
 
 
 @njit(cache=True)
-def _project_3d(xp, P, T, Psl, Tsl, xyz, sel, s0, iters):
+def _project_3d(tab, xyz, sel, s0, iters):
     """PathFrame.project, point by point (see the comment above); point i
     is row ``sel[i]`` of ``xyz``."""
     m = sel.size
@@ -246,13 +291,13 @@ def _project_3d(xp, P, T, Psl, Tsl, xyz, sel, s0, iters):
     for i in range(m):
         k = sel[i]
         s = s0[i]
-        j = _seek(xp, s, s0[i - 1] if i > 0 else np.nan, j)
-        out[i], j = _p3_one(xp, P, T, Psl, Tsl, xyz[k, 0], xyz[k, 1], xyz[k, 2], s, j, iters)
+        j = _seek(tab, s, s0[i - 1] if i > 0 else np.nan, j)
+        out[i], j = _p3_one(tab, xyz[k, 0], xyz[k, 1], xyz[k, 2], s, j, iters)
     return out
 
 
 @njit(cache=True)
-def _project_h(xp, P, T, Th, Psl, Thsl, xyz, sel, s0, iters):
+def _project_h(tab, xyz, sel, s0, iters):
     """PathFrame.project_h, point by point (see the comment above); point i
     is row ``sel[i]`` of ``xyz``."""
     m = sel.size
@@ -263,9 +308,8 @@ def _project_h(xp, P, T, Th, Psl, Thsl, xyz, sel, s0, iters):
     for i in range(m):
         k = sel[i]
         s = s0[i]
-        j = _seek(xp, s, s0[i - 1] if i > 0 else np.nan, j)
-        out_s[i], out_v[i], out_h[i], j = _ph_one(xp, P, T, Th, Psl, Thsl, xyz[k, 0], xyz[k, 1],
-                                                  xyz[k, 2], s, j, iters)
+        j = _seek(tab, s, s0[i - 1] if i > 0 else np.nan, j)
+        out_s[i], out_v[i], out_h[i], j = _ph_one(tab, xyz[k, 0], xyz[k, 1], xyz[k, 2], s, j, iters)
     return out_s, out_v, out_h
 
 
