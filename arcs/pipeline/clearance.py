@@ -342,14 +342,16 @@ class _PointStore:
     structures are is known only once the lane model (which needs the whole
     drive) is: so the points wait, on disk once they pass ``budget_mb``
     (a tunnel fills the detail scanner with ~200 000 points per second).
-    A record is a dict of the :data:`_OV_FIELDS` arrays.
+    A record is a dict of the :data:`_OV_FIELDS` arrays, and of the fields
+    attached once the stream is complete (:meth:`attach`).
     """
 
     def __init__(self, budget_mb: float, folder=None):
         self.budget = float(budget_mb) * 1e6
         self.folder = folder
         self._tmp = None
-        self.records: list = []     # [s_lo, s_hi, dict of arrays or path]
+        self.records: list = []     # [s_lo, s_hi, dict of arrays or path, n (spilled)]
+        self.extra: list = []       # (name, dtype) of the attached fields, in file order
         self.in_memory = 0
         self.n = 0
         self.spilled = 0
@@ -383,7 +385,7 @@ class _PointStore:
                 # file read back once or twice by this process)
                 path = Path(self._tmp.name) / f"rec{len(self.records)}_{self.spilled}.bin"
                 with open(path, "wb") as fh:
-                    for name, _dtype in _OV_FIELDS:
+                    for name, _dtype in self._fields():
                         r[2][name].tofile(fh)
                 nb = self._nbytes(r[2])
                 r.append(r[2]["sh"].size)
@@ -393,13 +395,15 @@ class _PointStore:
                 return True
         return False
 
-    @staticmethod
-    def _load(r):
+    def _fields(self):
+        return _OV_FIELDS + tuple(self.extra)
+
+    def _load(self, r):
         if isinstance(r[2], dict):
             return r[2]
         out = {}
         with open(r[2], "rb") as fh:
-            for name, dtype in _OV_FIELDS:
+            for name, dtype in self._fields():
                 out[name] = np.fromfile(fh, dtype=dtype, count=r[3])
         return out
 
@@ -407,6 +411,20 @@ class _PointStore:
         """Every record, in order (loaded one at a time)."""
         for r in self.records:
             yield self._load(r)
+
+    def attach(self, name: str, dtype, values) -> None:
+        """Add field ``name`` to every record: ``values(record)`` gives its
+        array (the records are visited in order, each loaded once); a
+        spilled record's file gets it appended."""
+        for r in self.records:
+            a = self._load(r)
+            x = np.ascontiguousarray(values(a), dtype=dtype)
+            if isinstance(r[2], dict):
+                r[2][name] = x
+            else:
+                with open(r[2], "ab") as fh:
+                    x.tofile(fh)
+        self.extra.append((name, dtype))
 
     def select(self, s0: float, s1: float) -> dict:
         """The points with contract chainage in [s0, s1], in order."""
@@ -422,8 +440,8 @@ class _PointStore:
             m = (s >= s0) & (s <= s1)
             parts.append({k: x[m] for k, x in a.items()})
         if not parts:
-            return {name: np.zeros(0, dtype) for name, dtype in _OV_FIELDS}
-        return {name: np.concatenate([p[name] for p in parts]) for name, _ in _OV_FIELDS}
+            return {name: np.zeros(0, dtype) for name, dtype in self._fields()}
+        return {name: np.concatenate([p[name] for p in parts]) for name, _ in self._fields()}
 
     def close(self) -> None:
         self.records = []
@@ -766,10 +784,15 @@ class Analyser:
         self.wheel_tree = cKDTree(np.c_[w_sh, w_v]) if w_sh.size else None
 
         # ---- structures: where the overhead points above the road lie
+        # every overhead point's lane (kept with it for the measurement)
         occ = _structures.Occupancy()
-        for rec in self.ovs:
-            occ.add_points(rec["sh"], rec["hq"], rec["v"], lm.lane_only(rec["sh"], rec["v"]) > 0,
-                           ds=rec["ds"])
+
+        def lane_of(rec):
+            lane = lm.lane_only(rec["sh"], rec["v"])
+            occ.add_points(rec["sh"], rec["hq"], rec["v"], lane > 0, ds=rec["ds"])
+            return lane
+
+        self.ovs.attach("lane", np.int8, lane_of)
         found = _structures.find_structures_binned(occ)
         _release_memory()
         sc_sensor = self.sc.get("sensor", int)
@@ -794,10 +817,9 @@ class Analyser:
         0.5 um at 10 m; every fit converts what it gathers)."""
         a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
         ov = {"sh": np.asarray(a["sh"], float), "v": a["v"], "h": a["h"], "hq": a["hq"],
-              "sensor": a["sensor"]}
+              "sensor": a["sensor"], "lane": a["lane"]}
         ov["s"] = ov["sh"] + a["ds"]
         # the left border is looked up only where needed (_left_v)
-        ov["lane"] = lm.lane_only(ov["sh"], ov["v"])
         return ov
 
     def _left_v(self, ov, idx):
