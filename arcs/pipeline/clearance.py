@@ -217,18 +217,34 @@ def _lanes_present(lane, ins):
     return np.flatnonzero(seen)
 
 
+def _s_of(ov, idx):
+    """Contract chainage of the structure points ``idx`` (sh + ds)."""
+    return ov["sh"][idx] + ov["ds"][idx]
+
+
 @njit(cache=True)
-def _bin_min(s, h, ins, lane, ln, s0, width):
-    """Lowest ``h`` per ``width`` bin of chainage from ``s0`` of the points
-    ``ins`` in lane ``ln`` (NaN for an empty bin), up to the last occupied."""
+def _in_range(sh, ds, s0, s1):
+    """s0 <= sh + ds <= s1 (the points' contract chainage, not materialised)."""
+    out = np.empty(sh.size, np.bool_)
+    for i in range(sh.size):
+        s = sh[i] + np.float64(ds[i])
+        out[i] = s >= s0 and s <= s1
+    return out
+
+
+@njit(cache=True)
+def _bin_min(sh, ds, h, ins, lane, ln, s0, width):
+    """Lowest ``h`` per ``width`` bin of contract chainage (sh + ds) from
+    ``s0`` of the points ``ins`` in lane ``ln`` (NaN for an empty bin), up
+    to the last occupied."""
     nb = 0
-    for i in range(s.size):
+    for i in range(sh.size):
         if ins[i] and lane[i] == ln:
-            nb = max(nb, np.int64(np.floor((s[i] - s0) / width)) + 1)
+            nb = max(nb, np.int64(np.floor((sh[i] + np.float64(ds[i]) - s0) / width)) + 1)
     low = np.full(nb, np.inf)
-    for i in range(s.size):
+    for i in range(sh.size):
         if ins[i] and lane[i] == ln:
-            b = np.int64(np.floor((s[i] - s0) / width))
+            b = np.int64(np.floor((sh[i] + np.float64(ds[i]) - s0) / width))
             if b >= 0 and h[i] < low[b]:
                 low[b] = h[i]
     for b in range(nb):
@@ -451,6 +467,76 @@ class _PointStore:
             self._tmp = None
 
 
+class _ScanKeep:
+    """Whole profile scans that see a structure, for the cross-section
+    drawings: the report draws the one nearest each lane's minimum, known
+    only at the end.  Their place (sh, s) stays in memory; their beams
+    (lateral, height, class) wait in a scratch file (a survey hour keeps
+    about 10^5 of them, ~100 MB).
+    """
+
+    def __init__(self, folder=None):
+        self.folder = folder
+        self._tmp = None
+        self._fh = None
+        self._end = 0
+        self._rows: list = []       # per add: (keys, sh, s, offsets, counts)
+        self._index = None
+
+    def __len__(self) -> int:
+        return sum(r[0].size for r in self._rows)
+
+    def add(self, keys, sh, s, v, h, cls, ok) -> None:
+        """Scans ``keys`` (cross-section ids) at (sh, s), their beams ``ok``
+        of (R, B) arrays v, h (stored float32) and cls."""
+        import tempfile
+
+        keys = np.asarray(keys, np.int64)
+        if keys.size == 0:
+            return
+        if self._fh is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="arcs-sections-", dir=self.folder)
+            self._fh = open(Path(self._tmp.name) / "scans.bin", "w+b")
+        counts = ok.sum(axis=1)
+        pre = np.r_[0, np.cumsum(counts)[:-1]]
+        n = int(counts.sum())
+        self._fh.seek(self._end)
+        v[ok].astype(np.float32).tofile(self._fh)      # row after row: [v][h][cls] blocks of n
+        h[ok].astype(np.float32).tofile(self._fh)
+        np.ascontiguousarray(cls[ok], np.uint8).tofile(self._fh)
+        self._rows.append((keys, np.asarray(sh, float), np.asarray(s, float),
+                           np.c_[self._end + 4 * pre, self._end + 4 * n + 4 * pre, self._end + 8 * n + pre],
+                           counts))
+        self._end += 9 * n
+        self._index = None
+
+    def nearest(self, s):
+        """(sh, s, v, h, cls) of the kept scan nearest to chainage ``s`` (of
+        two equally near the lower id)."""
+        if self._index is None:
+            cat = [np.concatenate([r[k] for r in self._rows]) for k in range(5)]
+            order = np.argsort(cat[0], kind="stable")
+            self._index = [a[order] for a in cat]
+        _keys, shs, ss, offs, counts = self._index
+        j = int(np.argmin(np.abs(ss - s)))
+        n = int(counts[j])
+        out = []
+        for off, dtype in zip(offs[j], (np.float32, np.float32, np.uint8), strict=True):
+            self._fh.seek(int(off))
+            out.append(np.fromfile(self._fh, dtype=dtype, count=n))
+        return (float(shs[j]), float(ss[j]), *out)
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+        self._rows = []
+        self._index = None
+
+
 class _RoadBuffer:
     """Road points kept only near overhead points.
 
@@ -529,7 +615,7 @@ class Analyser:
         self.ovs = _PointStore(o["overhead_budget_mb"], o["scratch_dir"])   # overhead points
         self.ln = _Store()          # line candidates
         self.sc = _Store()          # scans of every sensor (coverage)
-        self.keep = {}              # full profile scans with overhead (details)
+        self.keep = _ScanKeep(o["scratch_dir"])   # full profile scans with overhead (details)
         self.n_xs = 0
         self.sig_road = []
         self._last_section = None   # (t, [c0, c1, c2, left, right]) carried to the next chunk
@@ -670,13 +756,9 @@ class Analyser:
                     over_sh.append(sh_rec)
                     # keep whole profile scans that see a structure (cross-section plots)
                     n_over = np.bincount(ri[rec], minlength=S)
-                    okP = P.usable & np.isfinite(h)
-                    for r in np.flatnonzero(n_over >= 3):   # per scan kept, not per point
-                        okr = okP[r]
-                        self.keep[int(rowmap[r])] = (float(o_sh[r]), float(o_s[r]),
-                                                     v[r][okr].astype(np.float32),
-                                                     h[r][okr].astype(np.float32),
-                                                     c.cls[r][okr].copy())
+                    kr = np.flatnonzero(n_over >= 3)
+                    self.keep.add(rowmap[kr], o_sh[kr], o_s[kr], v[kr], h[kr], c.cls[kr],
+                                  (P.usable & np.isfinite(h))[kr])
             else:
                 # the other scanners: one compiled pass over their usable beams
                 usable = np.ascontiguousarray(c.usable).reshape(-1)
@@ -746,6 +828,7 @@ class Analyser:
             return self._finish()
         finally:
             self.ovs.close()
+            self.keep.close()
 
     def _finish(self) -> Analysis:
         o = self.o
@@ -818,7 +901,7 @@ class Analyser:
         a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
         ov = {"sh": np.asarray(a["sh"], float), "v": a["v"], "h": a["h"], "hq": a["hq"],
               "sensor": a["sensor"], "lane": a["lane"]}
-        ov["s"] = ov["sh"] + a["ds"]
+        ov["ds"] = a["ds"]      # contract chainage s = sh + ds (_s_of: not held for every point)
         # the left border is looked up only where needed (_left_v)
         return ov
 
@@ -1033,9 +1116,8 @@ class Analyser:
         # the stretch of the (time-ordered) points that holds this
         # structure's, as views: every selection below is then over the
         # structure, not over the whole survey, and nothing is copied
-        ins = (ov["s"] >= s0) & (ov["s"] <= s1)
-        nz = np.flatnonzero(ins)
-        a, b = (int(nz[0]), int(nz[-1]) + 1) if nz.size else (0, 0)
+        ins = _in_range(ov["sh"], ov["ds"], s0, s1)
+        a, b = (int(np.argmax(ins)), ins.size - int(np.argmax(ins[::-1]))) if ins.any() else (0, 0)
         ov = {key: arr[a:b] for key, arr in ov.items()}
         ins = ins[a:b]
         self._trees = {}      # trees are keyed by indices into this structure's points
@@ -1175,8 +1257,8 @@ class Analyser:
                 clr = clr_refit
         left_v = self._left_v(ov, i)
         entry = dict(lane=int(ln), clearance_m=round(float(clr), 4), uncertainty_m=round(float(unc), 4),
-                     chainage_m=round(float(ov["s"][i]), 3),
-                     from_start_m=round(round(float(ov["s"][i]), 3) - round(s0, 3), 3),
+                     chainage_m=round(float(_s_of(ov, i)), 3),
+                     from_start_m=round(round(float(_s_of(ov, i)), 3) - round(s0, 3), 3),
                      offset_from_left_border_m=round(float(left_v - ov["v"][i]), 3), sensor=name)
         # cross-check: the other scanner's fit at the same place
         others = {}
@@ -1212,15 +1294,15 @@ class Analyser:
         # the clearance profile along the structure (per chainage bin, lowest fitted)
         prof_s, prof_c, prof_k = [], [], []
         for k2, (ck_all, clr_all, _unc_all, _gap_all) in per_sensor.items():
-            prof_s.append(ov["s"][ck_all])
+            prof_s.append(_s_of(ov, ck_all))
             prof_c.append(clr_all)
             prof_k.append(np.full(ck_all.size, k2))
         ps, pc, pk_ = np.concatenate(prof_s), np.concatenate(prof_c), np.concatenate(prof_k)
         # raw lane profile over all points (for drawing): lowest quick height per 0.5 m bin
-        low = _bin_min(ov["s"], ov["hq"], ins, ov["lane"], ln, s0, 0.5)
+        low = _bin_min(ov["sh"], ov["ds"], ov["hq"], ins, ov["lane"], ln, s0, 0.5)
         lane_det = dict(lane=int(ln), profile_chainage_m=s0 + 0.5 * (np.arange(low.size) + 0.5),
                         profile_raw_clearance_m=low, fit_chainage_m=ps, fit_clearance_m=pc,
-                        fit_sensor=pk_, min_chainage_m=float(ov["s"][i]),
+                        fit_sensor=pk_, min_chainage_m=float(_s_of(ov, i)),
                         min_offset_m=float(left_v - ov["v"][i]), min_clearance_m=float(clr),
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
                         min_h_m=float(ov["h"][i]))
@@ -1265,18 +1347,15 @@ class Analyser:
             idx = idx[:: int(np.ceil(idx.size / max_pts))]
         lm = self.lane_model
         rows = (lm.sh >= s0 - 5) & (lm.sh <= s1 + 5)
-        return dict(plan_s_m=ov["s"][idx], plan_offset_m=self._left_v(ov, idx) - ov["v"][idx],
+        return dict(plan_s_m=_s_of(ov, idx), plan_offset_m=self._left_v(ov, idx) - ov["v"][idx],
                     plan_clearance_m=ov["hq"][idx], plan_sensor=ov["sensor"][idx],
                     lines_chainage_m=lm.sh[rows], lines_offset_m=lm.offsets()[rows])
 
     def _section(self, best, ov, ins):
         """The profile cross-section nearest the structure's lowest lane minimum."""
-        if not self.keep:
+        if not len(self.keep):
             return {}
-        keys = np.array(sorted(self.keep))
-        ss = np.array([self.keep[k][1] for k in keys])
-        j = int(np.argmin(np.abs(ss - best["chainage_m"])))
-        sh, s, v, h, cls = self.keep[int(keys[j])]
+        sh, s, v, h, cls = self.keep.nearest(best["chainage_m"])
         lm = self.lane_model
         r = lm.row(np.array([sh]))[0]
         b = lm.bounds[r]

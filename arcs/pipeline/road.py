@@ -47,26 +47,29 @@ class PathFrame:
         p = np.asarray(traj.pos, float)
         keep = np.r_[True, np.diff(s) > 1e-6]
         keep &= np.isfinite(s) & np.all(np.isfinite(p), axis=1)
-        self.s = s[keep]
-        self.p = p[keep]
-        if self.s.size < 2:
+        ss = s[keep]
+        pp = p[keep]
+        if ss.size < 2:
             # a standing vehicle: any direction; use the vehicle heading
-            self.s = np.array([s[0], s[0] + 1.0])
-            self.p = np.vstack([p[0], p[0] + [1.0, 0, 0]])
-        t = np.gradient(self.p, self.s, axis=0)
-        self.T = t / np.linalg.norm(t, axis=1, keepdims=True)
-        th = self.T[:, :2] / np.linalg.norm(self.T[:, :2], axis=1, keepdims=True)
-        self.Th = th
-        self.N = np.stack([-th[:, 1], th[:, 0]], axis=1)   # left normal
+            ss = np.array([s[0], s[0] + 1.0])
+            pp = np.vstack([p[0], p[0] + [1.0, 0, 0]])
+        t = np.gradient(pp, ss, axis=0)
+        T = t / np.linalg.norm(t, axis=1, keepdims=True)
+        th = T[:, :2] / np.linalg.norm(T[:, :2], axis=1, keepdims=True)
+        # np.interp's segment slopes (it computes them the same way)
+        ds = np.diff(ss)[:, None]
+        # the path is held once, in the table the compiled projections read;
+        # p, T and Th are views of it (a long drive's trajectory is large)
+        self.tab = _path_table(ss, pp, T, th, np.diff(pp, axis=0) / ds, np.diff(T, axis=0) / ds,
+                               np.diff(th, axis=0) / ds)
+        del pp, T, th, t
+        self.s = ss
+        self.p = self.tab[:, _P:_P + 3]
+        self.T = self.tab[:, _T:_T + 3]
+        self.Th = self.tab[:, _TH:_TH + 2]
         self.t_traj = np.asarray(traj.t, float)
         self.s_traj = s
         self.traj = traj
-        # np.interp's segment slopes (it computes them the same way)
-        ds = np.diff(self.s)[:, None]
-        self._sl_p = np.diff(self.p, axis=0) / ds
-        self._sl_T = np.diff(self.T, axis=0) / ds
-        self._sl_Th = np.ascontiguousarray(np.diff(self.Th, axis=0) / ds)
-        self.tab = _path_table(self.s, self.p, self.T, self.Th, self._sl_p, self._sl_T, self._sl_Th)
 
     # -- interpolation ------------------------------------------------------
     def _interp(self, s, arr):
