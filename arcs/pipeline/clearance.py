@@ -443,21 +443,30 @@ class _PointStore:
         self.extra.append((name, dtype))
 
     def select(self, s0: float, s1: float) -> dict:
-        """The points with contract chainage in [s0, s1], in order."""
-        parts = []
-        for r in self.records:
-            if r[1] < s0 or r[0] > s1:
-                continue
+        """The points with contract chainage in [s0, s1], in order.
+
+        Filled record by record into arrays sized for every overlapping
+        record (the untouched tail is never faulted in): one record and the
+        result in memory, not the parts and their concatenation too."""
+        recs = [r for r in self.records if not (r[1] < s0 or r[0] > s1)]
+        cap = sum(r[2]["sh"].size if isinstance(r[2], dict) else r[3] for r in recs)
+        out = {name: np.empty(cap, dtype) for name, dtype in self._fields()}
+        n = 0
+        for r in recs:
             a = self._load(r)
             if r[0] >= s0 and r[1] <= s1:
-                parts.append(a)
-                continue
-            s = a["sh"] + a["ds"]
-            m = (s >= s0) & (s <= s1)
-            parts.append({k: x[m] for k, x in a.items()})
-        if not parts:
-            return {name: np.zeros(0, dtype) for name, dtype in self._fields()}
-        return {name: np.concatenate([p[name] for p in parts]) for name, _ in self._fields()}
+                k = a["sh"].size
+                for name, x in out.items():
+                    x[n:n + k] = a[name]
+            else:
+                s = a["sh"] + a["ds"]
+                m = (s >= s0) & (s <= s1)
+                k = int(np.count_nonzero(m))
+                for name, x in out.items():
+                    np.compress(m, a[name], out=x[n:n + k])
+            n += k
+            del a
+        return {name: x[:n] for name, x in out.items()}
 
     def close(self) -> None:
         self.records = []
@@ -1025,12 +1034,14 @@ class Analyser:
             seg = np.where(seg >= 1, seg - 1, seg + 1)
         return out, se
 
-    def _reach(self) -> float:
-        """How far along the drive a query into a neighbour index can reach
-        from its candidate: the widest fit neighbourhood, or the support
-        ball seen through a fit's scaled 2D index."""
+    def _reach(self, role: str | None = None) -> float:
+        """How far along the drive a query into a sensor's neighbour index
+        can reach from its candidate: its fit neighbourhood, or the support
+        ball seen through the fit's scaled 2D index (the queries into a
+        sensor's index use its own radii, also at the other sensor's
+        candidates); without ``role`` the widest over the sensors."""
         o = self.o
-        roles = set(self.roles.values()) or {"profile"}
+        roles = {role} if role else (set(self.roles.values()) or {"profile"})
         return 1.01 * max(max(_opt(o, "fit_rad_s", r),
                               o["support_m"] * np.hypot(1.0, _opt(o, "fit_rad_s", r) / _opt(o, "fit_rad_v", r)))
                           for r in roles)
@@ -1040,7 +1051,7 @@ class Analyser:
         chainage (once per structure: shared by its lanes)."""
         key = ("along", k)
         if key not in self._trees:
-            pk = np.flatnonzero(ins & (ov["sensor"] == k))
+            pk = np.flatnonzero(ins & (ov["sensor"] == k)).astype(np.int32)   # (a tunnel's millions)
             self._trees[key] = (pk, AlongIndex(ov["sh"][pk], self._reach()))
         return self._trees[key]
 
@@ -1182,12 +1193,12 @@ class Analyser:
             picks.append((k, role, pk, ck, along))
         # every query into a sensor's neighbour index (its own fits, the
         # detail scanner's look at the profile candidates) lies within a fit
-        # radius along the drive of some candidate of this lane: the index
+        # radius (its own) along the drive of some candidate of this lane: the index
         # holds only the points there (a tunnel's millions need not be sorted
         # for a few hundred queries); the fits see the same neighbours
         c_sh = np.concatenate([ov["sh"][c] for _k, _r, _p, c, _a in picks]) if picks else np.zeros(0)
         for k, role, pk, ck, along in picks:
-            pk_fit = pk[along.near(c_sh, self._reach())]
+            pk_fit = pk[along.near(c_sh, self._reach(role))]
             a, se, nn, rms, tree, thin = self._fit_sensor(k, pk_fit, ck, ov)
             fits[k] = (pk, tree)
             good = np.isfinite(a)

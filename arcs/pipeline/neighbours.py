@@ -45,7 +45,7 @@ def _bucket_sort(x, y, width):
     for k in range(nb):
         starts[k + 1] += starts[k]
     fill = starts[:-1].copy()
-    order = np.empty(n, np.int64)
+    order = np.empty(n, np.int32)          # a structure holds far fewer than 2**31 points
     for i in range(n):
         k = key[i]
         order[fill[k]] = i
