@@ -19,10 +19,15 @@ stage (``ProcessResult.timings``: the child wraps ``process_session`` and
 dumps them, as the CLI prints only the total; the stage clock is switched
 to the process CPU time, so that the stage times hold on a shared machine).
 
-Peak RSS for a 1-hour session is a linear extrapolation from the two
-longest drives run (600 s and 1200 s, the latter from
-``data/scenes/long-1h.toml``; ``--quick``: 20 s and 60 s), *not* a
-measurement.
+Peak RSS for a 1-hour session is *measured* on the 3600 s drive from
+``data/scenes/long-1h.toml`` (generated once, about 40 minutes of one core,
+then cached); the 1200 s drive from the same scene gives the slope of peak
+RSS against drive time.  ``--quick``: 20 s and 60 s, no baseline.
+
+The 10-minute drive (the real-time factor target) runs three times, and
+the baseline's three times interleaved with them: the best of each three is
+reported (a shared virtual machine's noise is all upwards), with the median
+beside it.
 
 Targets (issue 7): >= 50x real time on one core; peak RSS < 2 GB at 1 h.
 """
@@ -259,53 +264,76 @@ def _report(sess: Path, f: dict, r: dict) -> None:
 
 
 def run(quick: bool = False) -> None:
-    # 600 s: the issue's 10-minute drive (real-time factor); the longest two
-    # give the slope of peak RSS against drive time (1-hour extrapolation)
-    durations = (20.0, 60.0) if quick else (60.0, 600.0, 1200.0)
+    # 600 s: the issue's 10-minute drive (real-time factor), three times
+    # with the baseline's interleaved; 1200 s and 3600 s: peak RSS against
+    # drive time, measured at one hour
+    durations = (20.0, 60.0) if quick else (60.0, 600.0, 1200.0, 3600.0)
+    repeats = 1 if quick else 3
     print(f"scene {_scene().relative_to(ROOT)} (beyond 600 s {SCENE_1H.relative_to(ROOT)}), seed {SEED}; "
           f"cache {CACHE.relative_to(ROOT)}; durations {', '.join(f'{d:.0f} s' for d in durations)}",
           flush=True)
     warm = session(WARMUP_S)
     sessions = [session(d) for d in durations]
+    d10 = 600.0 if 600.0 in durations else durations[-1]
+    base = None if quick else baseline_tree()
     print(f"  warm-up run on the {WARMUP_S:.0f} s drive (numba cache) ...", flush=True)
     process(warm)
+    if base is not None:
+        process(warm, code=base, tag="-baseline")
     rows = []
+    base_runs = []
     for sess in sessions:
         f = _facts(sess)
         for k, (hz, nb) in sorted(f["scanners"].items()):
             print(f"  {sess.name}: {k} {hz:g} Hz x {nb} beams")
-        r = process(sess)
+        runs = []
+        for i in range(repeats if f["duration_s"] == d10 else 1):
+            runs.append(process(sess))
+            if base is not None and f["duration_s"] == d10:
+                print(f"  baseline {base.name}, run {i + 1} of {repeats} ...", flush=True)
+                base_runs.append(process(sess, code=base, tag="-baseline"))
+        r = min(runs, key=lambda x: x["wall_s"])
+        if len(runs) > 1:
+            r = dict(r, walls=sorted(x["wall_s"] for x in runs))
         _report(sess, f, r)
+        if len(runs) > 1:
+            print(f"    (best of {len(runs)} runs; wall of each: "
+                  f"{', '.join(f'{w:.1f}' for w in r['walls'])} s, median {r['walls'][len(runs) // 2]:.1f} s)")
         rows.append((f, r))
     if any("killed_at_s" in r for _f, r in rows):
         print(f"\n  a run passed the {RSS_LIMIT_GB:g} GB RSS guard: the 1-hour peak RSS is "
-              f"above that; no extrapolation")
+              f"above that")
         return
-    (f1, r1), (f2, r2) = rows[-2], rows[-1]
-    d1, d2 = f1["duration_s"], f2["duration_s"]
-    slope = (r2["rss_mb"] - r1["rss_mb"]) / (d2 - d1)
-    rss_1h = r2["rss_mb"] + max(slope, 0.0) * (3600.0 - d2)
-    print("\n  peak RSS: " + ", ".join(f"{r['rss_mb']:.0f} MB at {f['duration_s']:.0f} s" for f, r in rows)
-          + f": {slope:.3f} MB per drive second between the last two")
-    if quick:
-        print("  (--quick: the short drives differ in what they hold, no 1-hour extrapolation)")
+    print("\n  peak RSS: " + ", ".join(f"{r['rss_mb']:.0f} MB at {f['duration_s']:.0f} s" for f, r in rows))
+    if len(rows) >= 2:
+        (f1, r1), (f2, r2) = rows[-2], rows[-1]
+        slope = (r2["rss_mb"] - r1["rss_mb"]) / (f2["duration_s"] - f1["duration_s"])
+        print(f"  {slope:.3f} MB per drive second between the last two")
+    hour = next((r for f, r in rows if f["duration_s"] >= 3600.0), None)
+    if hour is not None:
+        print(f"  1-hour session: {hour['rss_mb'] / 1024:.2f} GB peak RSS (measured; target < "
+              f"{TARGET_RSS_GB:.0f} GB): {'meets' if hour['rss_mb'] / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
     else:
-        print(f"  1-hour session: ~{rss_1h / 1024:.2f} GB peak RSS (LINEAR EXTRAPOLATION from "
-              f"{d1:.0f} s and {d2:.0f} s, not measured; target < {TARGET_RSS_GB:.0f} GB): "
-              f"{'meets' if rss_1h / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
-    f10, r10 = next(((f, r) for f, r in rows if f["duration_s"] == 600.0), rows[-1])
-    d10 = f10["duration_s"]
-    base = None if quick else baseline_tree()
-    if base is not None:
-        s10 = next(sess for sess in sessions if _facts(sess)["duration_s"] == d10)
-        print(f"\n  baseline {base.name} on the {d10:.0f} s drive (same machine, same run) ...", flush=True)
-        process(session(WARMUP_S), code=base, tag="-baseline")
-        rb = process(s10, code=base, tag="-baseline")
-        if "killed_at_s" in rb:
-            print(f"  baseline passed the {RSS_LIMIT_GB:g} GB RSS guard after {rb['killed_at_s']:.0f} s")
+        print("  (--quick: no 1-hour drive)")
+    f10, r10 = next(((f, r) for f, r in rows if f["duration_s"] == d10), rows[-1])
+    ok_base = [b for b in base_runs if "killed_at_s" not in b]
+    if base is not None and base_runs:
+        if not ok_base:
+            print(f"  baseline passed the {RSS_LIMIT_GB:g} GB RSS guard after {base_runs[0]['killed_at_s']:.0f} s")
         else:
-            print(f"  baseline: wall {rb['wall_s']:.1f} s, CPU {rb['cpu_s']:.1f} s, peak RSS "
-                  f"{rb['rss_mb']:.0f} MB, real-time factor {d10 / rb['wall_s']:.1f}x")
+            rb = min(ok_base, key=lambda x: x["wall_s"])
+            walls = sorted(x["wall_s"] for x in ok_base)
+            print(f"\n  baseline {base.name} on the {d10:.0f} s drive (same machine, same run, best of "
+                  f"{len(ok_base)}: {', '.join(f'{w:.1f}' for w in walls)} s): wall {rb['wall_s']:.1f} s, "
+                  f"CPU {rb['cpu_s']:.1f} s, peak RSS {rb['rss_mb']:.0f} MB, real-time factor "
+                  f"{d10 / rb['wall_s']:.1f}x")
+            tb = rb.get("timings") or {}
+            tn = r10.get("timings") or {}
+            st = [k for k in tn if k != "total" and not k.startswith("cpu_")]
+            if tb and st:
+                print("    stage   CPU s now   baseline")
+                for k in sorted(st, key=lambda k: -tb.get(k, 0.0)):
+                    print(f"    {k:<10} {tn[k]:8.2f} {tb.get(k, float('nan')):10.2f}")
             print(f"  now vs baseline: {rb['wall_s'] / r10['wall_s']:.2f}x faster (wall), "
                   f"{rb['cpu_s'] / r10['cpu_s']:.2f}x less CPU, peak RSS "
                   f"{r10['rss_mb'] / rb['rss_mb']:.2f} of the baseline's")

@@ -372,44 +372,36 @@ class _PointStore:
         self.n = 0
         self.spilled = 0
 
-    @staticmethod
-    def _nbytes(rec) -> int:
-        return sum(a.nbytes for a in rec.values())
-
     def add(self, **fields) -> None:
-        # copies: callers pass views of their scratch buffers
-        rec = {name: np.array(fields[name], dtype=dtype) for name, dtype in _OV_FIELDS}
-        n = rec["sh"].size
+        """One record (callers pass views of their scratch buffers): copied
+        into memory while the store is under its budget, else written
+        straight to a scratch file (the earliest records stay in memory)."""
+        sh = fields["sh"]
+        n = int(np.size(sh))
         if n == 0:
             return
-        s = rec["sh"] + rec["ds"]
-        self.records.append([float(s.min()), float(s.max()), rec])
-        self.in_memory += self._nbytes(rec)
+        s = np.asarray(sh) + np.asarray(fields["ds"])
+        lo, hi = float(s.min()), float(s.max())
+        del s
+        nbytes = sum(n * np.dtype(dtype).itemsize for _name, dtype in _OV_FIELDS)
         self.n += n
-        while self.in_memory > self.budget:
-            if not self._spill_oldest():
-                break
-
-    def _spill_oldest(self) -> bool:
+        if self.in_memory + nbytes <= self.budget:
+            rec = {name: np.array(fields[name], dtype=dtype) for name, dtype in _OV_FIELDS}
+            self.records.append([lo, hi, rec])
+            self.in_memory += nbytes
+            return
         import tempfile
 
-        for r in self.records:
-            if isinstance(r[2], dict):
-                if self._tmp is None:
-                    self._tmp = tempfile.TemporaryDirectory(prefix="arcs-overhead-", dir=self.folder)
-                # raw field after field (no zip container, no CRC: a scratch
-                # file read back once or twice by this process)
-                path = Path(self._tmp.name) / f"rec{len(self.records)}_{self.spilled}.bin"
-                with open(path, "wb") as fh:
-                    for name, _dtype in self._fields():
-                        r[2][name].tofile(fh)
-                nb = self._nbytes(r[2])
-                r.append(r[2]["sh"].size)
-                self.in_memory -= nb
-                self.spilled += nb
-                r[2] = path
-                return True
-        return False
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="arcs-overhead-", dir=self.folder)
+        # raw field after field (no zip container, no CRC: a scratch file
+        # read back once or twice by this process)
+        path = Path(self._tmp.name) / f"rec{len(self.records)}.bin"
+        with open(path, "wb") as fh:
+            for name, dtype in _OV_FIELDS:
+                np.ascontiguousarray(fields[name], dtype=dtype).tofile(fh)
+        self.records.append([lo, hi, path, n])
+        self.spilled += nbytes
 
     def _fields(self):
         return _OV_FIELDS + tuple(self.extra)
