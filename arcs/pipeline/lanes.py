@@ -549,30 +549,39 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         i0 = _back_start(sc_sh, vis, a, die_m)
         if i0 < a:
             lo_s = min(lo_s, sc_sh[i0] - ext_m)
-        idx = np.arange(n)
-        vals = np.where((idx >= min(i0, a)) & (idx < b) & (sc_sh >= lo_s) & (sc_sh <= hi_s), vp, np.nan)
-        lines.append((hk.size, vals))
+        w0 = min(i0, a)
+        vals = np.where((sc_sh[w0:b] >= lo_s) & (sc_sh[w0:b] <= hi_s), vp[w0:b], np.nan)
+        # held as its window of cross-sections (NaN outside it): a survey
+        # hour has ~10^5 cross-sections and hundreds of line segments
+        f = np.flatnonzero(np.isfinite(vals))
+        lines.append((hk.size, w0 + int(f[0]), vals[f[0]:f[-1] + 1].copy()) if f.size else
+                     (hk.size, w0, vals[:0]))
     dhist = d
     # stage two: distance selector (Eq. 11) against stronger lines
+    # (compared where both windows overlap: elsewhere one of them is NaN)
     lines.sort(key=lambda x: -x[0])
     acc = []
-    for hits, vals in lines:
+    for hits, w0, vals in lines:
         good = True
-        for _, other in acc:
-            both = np.isfinite(vals) & np.isfinite(other)
+        for _, u0, other in acc:
+            lo, hi = max(w0, u0), min(w0 + vals.size, u0 + other.size)
+            if hi - lo < 3:
+                continue
+            x, y = vals[lo - w0:hi - w0], other[lo - u0:hi - u0]
+            both = np.isfinite(x) & np.isfinite(y)
             if both.sum() < 3:
                 continue
-            sep = np.median(np.abs(vals[both] - other[both]))
+            sep = np.median(np.abs(x[both] - y[both]))
             nn = max(round(sep / lane_w_m), 1)
             if abs(sep - nn * lane_w_m) > delta_m and sep < lane_w_m * 4:
                 good = False
                 break
         if good:
-            acc.append((hits, vals))
+            acc.append((hits, w0, vals))
     L = max(len(acc), 1)
     M = np.full((n, L), np.nan)
-    for k, (_, vals) in enumerate(acc):
-        M[:, k] = vals
+    for k, (_, w0, vals) in enumerate(acc):
+        M[w0:w0 + vals.size, k] = vals
     M = -np.sort(-M, axis=1)          # NaN last, left (largest v) first
     # borders: the outermost lines; the road edge only where no line is seen
     # on that side of the vehicle (an endless verge has no edge to find)
