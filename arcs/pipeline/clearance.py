@@ -204,6 +204,56 @@ def _unit_bins(x):
 
 
 @njit(cache=True)
+def _index_by(ins, lane, sensor, ns, n_keys, by_lane):
+    """The points ``ins`` grouped by key = lane * ns + sensor (``by_lane``)
+    or sensor (a stable counting sort): group g is
+    ``order[starts[g]:starts[g + 1]]``, ascending (what
+    np.flatnonzero(ins & (key == g)) gives, for every g in one pass)."""
+    starts = np.zeros(n_keys + 1, np.int64)
+    for i in range(ins.size):
+        if ins[i]:
+            g = np.int64(lane[i]) * ns + sensor[i] if by_lane else np.int64(sensor[i])
+            starts[g + 1] += 1
+    for g in range(n_keys):
+        starts[g + 1] += starts[g]
+    fill = starts[:-1].copy()
+    order = np.empty(starts[n_keys], np.int64)
+    for i in range(ins.size):
+        if ins[i]:
+            g = np.int64(lane[i]) * ns + sensor[i] if by_lane else np.int64(sensor[i])
+            order[fill[g]] = i
+            fill[g] += 1
+    return starts, order
+
+
+class _Groups:
+    """A structure's points by sensor, and by lane and sensor (indices
+    into its point arrays, ascending)."""
+
+    def __init__(self, ins, lane, sensor, n_sensors):
+        ns = max(int(n_sensors), int(sensor.max(initial=-1)) + 1, 1)
+        self.ns = ns
+        self.nl = int(lane.max(initial=0)) + 1
+        self._s = _index_by(ins, lane, sensor, ns, ns, False)
+        self._ls = _index_by(ins, lane, sensor, ns, self.nl * ns, True)
+
+    def sensor(self, k):
+        starts, order = self._s
+        return order[starts[k]:starts[k + 1]] if k < self.ns else order[:0]
+
+    def lane_sensor(self, ln, k):
+        starts, order = self._ls
+        g = ln * self.ns + k
+        return order[starts[g]:starts[g + 1]] if 0 <= ln < self.nl and k < self.ns else order[:0]
+
+    def lane_count(self, ln):
+        starts, _order = self._ls
+        if not 0 <= ln < self.nl:
+            return 0
+        return int(starts[(ln + 1) * self.ns] - starts[ln * self.ns])
+
+
+@njit(cache=True)
 def _lanes_present(lane, ins):
     """Sorted lane numbers (> 0) of the points ``ins``."""
     top = 0
@@ -1038,12 +1088,12 @@ class Analyser:
                               o["support_m"] * np.hypot(1.0, _opt(o, "fit_rad_s", r) / _opt(o, "fit_rad_v", r)))
                           for r in roles)
 
-    def _sensor_points(self, k, ins, ov):
+    def _sensor_points(self, k, groups, ov):
         """Sensor k's points of this structure and an AlongIndex over their
         chainage (once per structure: shared by its lanes)."""
         key = ("along", k)
         if key not in self._trees:
-            pk = np.flatnonzero(ins & (ov["sensor"] == k)).astype(np.int32)   # (a tunnel's millions)
+            pk = groups.sensor(k).astype(np.int32)   # (a tunnel's millions)
             self._trees[key] = (pk, AlongIndex(ov["sh"][pk], self._reach()))
         return self._trees[key]
 
@@ -1125,6 +1175,7 @@ class Analyser:
         ins = ins[a:b]
         self._trees = {}      # trees are keyed by indices into this structure's points
         lanes_here = _lanes_present(ov["lane"], ins)
+        groups = _Groups(ins, ov["lane"], ov["sensor"], len(self.sensors))
         # the lanes of the road here: from the lane model over the structure
         rows = (lm.sh >= s0 - 1) & (lm.sh <= s1 + 1)
         nl = lm.n_lanes[rows]
@@ -1141,11 +1192,11 @@ class Analyser:
             cover[name] = dict(scans=int(m.sum()),
                                spacing_m=float(np.median(d)) if d.size else None,
                                max_gap_m=float(d.max()) if d.size else None,
-                               points=int(np.sum(ins & (ov["sensor"] == k))))
+                               points=int(groups.sensor(k).size))
         entry["coverage"] = cover
         road_seen = {}
         for ln in range(1, n_lanes + 1):
-            res = self._lane(sid, ln, ins, ov, s0)
+            res = self._lane(sid, ln, ins, ov, s0, groups)
             if res is None:
                 continue
             lane_entry, lane_det, seen = res
@@ -1165,18 +1216,17 @@ class Analyser:
             det["section"] = self._section(best, ov, ins)
         return entry, det
 
-    def _lane(self, sid, ln, ins, ov, s0):
+    def _lane(self, sid, ln, ins, ov, s0, groups):
         o = self.o
-        sel = ins & (ov["lane"] == ln)
-        if not sel.any():
+        if groups.lane_count(ln) == 0:
             return None
         results = []
         fits = {}
         picks = []
         for k, name in enumerate(self.sensors):
             role = self.roles[name]
-            pk, along = self._sensor_points(k, ins, ov)
-            ck = np.flatnonzero(sel & (ov["sensor"] == k))
+            pk, along = self._sensor_points(k, groups, ov)
+            ck = groups.lane_sensor(ln, k)
             if ck.size == 0:
                 continue
             # candidates: lowest raw clearances (the minimum must be among them)
