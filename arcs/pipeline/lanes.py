@@ -626,6 +626,12 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
             o = np.argsort(np.where(np.isfinite(B), -B, np.inf), axis=1, kind="stable")
             B = np.take_along_axis(B, o, axis=1)
             inferred = np.take_along_axis(inferred, o, axis=1)
+    # every row holds its finite values first: the columns past the widest
+    # row are NaN throughout (a long drive accepts many line segments, a
+    # cross-section crosses a few of them)
+    wb = max(int(np.max(np.sum(np.isfinite(B), axis=1), initial=0)), 1)
+    wm = max(int(np.max(np.sum(np.isfinite(M), axis=1), initial=0)), 1)
+    B, inferred, M = B[:, :wb].copy(), inferred[:, :wb].copy(), M[:, :wm].copy()
     lm = LaneModel(sc_sh, B, M, le, re)
     lm.inferred = inferred
     lm.d = dhist
