@@ -333,10 +333,14 @@ def _role_of(session, sid):
         return "detail"
 
 
-def _near(pk, ov, i, rs, rv):
+def _near(pk, ov, i, rs, rv, along=None):
     """The points ``pk`` within the box (rs, rv) around point ``i`` (a
     superset of local_fit's ellipse there), in their order: a single-place
-    fit then builds its tree over these, not over the whole structure."""
+    fit then builds its tree over these, not over the whole structure.
+    ``along``: the AlongIndex over ``pk``'s chainages (the same test on the
+    few points near ``i`` instead of on all of them)."""
+    if along is not None:
+        pk = pk[along.near(ov["sh"][i:i + 1], rs * 1.000001)]
     m = (np.abs(ov["sh"][pk] - ov["sh"][i]) <= rs * 1.000001) & \
         (np.abs(ov["v"][pk] - ov["v"][i]) <= rv * 1.000001)
     return pk[m]
@@ -1292,7 +1296,7 @@ class Analyser:
         pk, tree = fits[k]
         grow = o["refit_grow"]
         rs, rv = _opt(o, "fit_rad_s", role) * grow, _opt(o, "fit_rad_v", role) * grow
-        pn = _near(pk, ov, i, rs, rv)
+        pn = _near(pk, ov, i, rs, rv, self._trees[("along", k)][1])
         a2, se2, nn2, rms2 = _road.local_fit(ov["sh"][i:i + 1], ov["v"][i:i + 1], ov["sh"][pn],
                                              ov["v"][pn], ov["h"][pn], rs, rv, _opt(o, "sigma", role),
                                              min_n=o["min_fit_pts"])
@@ -1329,7 +1333,7 @@ class Analyser:
             # (along the drive at least half the profile scanner's scan spacing)
             rs = max(_opt(o, "fit_rad_s", self.roles[name]), 0.25)
             rv = _opt(o, "fit_rad_v", self.roles[name])
-            pn = _near(pk, ov, i, rs, rv)
+            pn = _near(pk, ov, i, rs, rv, self._trees[("along", k2)][1])
             P_s, P_v, P_h = ov["sh"][pn], ov["v"][pn], ov["h"][pn]
             a2, se2, nn2, _ = _road.local_fit(ov["sh"][i:i + 1], ov["v"][i:i + 1], P_s, P_v, P_h, rs, rv,
                                               _opt(o, "sigma", role2), min_n=o["min_fit_pts"])
