@@ -204,11 +204,9 @@ def _unit_bins(x):
 
 
 @njit(cache=True)
-def _index_by(ins, lane, sensor, ns, n_keys, by_lane):
-    """The points ``ins`` grouped by key = lane * ns + sensor (``by_lane``)
-    or sensor (a stable counting sort): group g is
-    ``order[starts[g]:starts[g + 1]]``, ascending (what
-    np.flatnonzero(ins & (key == g)) gives, for every g in one pass)."""
+def _group_starts(ins, lane, sensor, ns, n_keys, by_lane):
+    """Group offsets of the points ``ins`` by key = lane * ns + sensor
+    (``by_lane``) or sensor: (n_keys + 1,) starts."""
     starts = np.zeros(n_keys + 1, np.int64)
     for i in range(ins.size):
         if ins[i]:
@@ -216,25 +214,40 @@ def _index_by(ins, lane, sensor, ns, n_keys, by_lane):
             starts[g + 1] += 1
     for g in range(n_keys):
         starts[g + 1] += starts[g]
+    return starts
+
+
+@njit(cache=True)
+def _group_fill(ins, lane, sensor, ns, by_lane, starts, order):
+    """A stable counting sort into ``order`` (see _index_by)."""
     fill = starts[:-1].copy()
-    order = np.empty(starts[n_keys], np.int64)
     for i in range(ins.size):
         if ins[i]:
             g = np.int64(lane[i]) * ns + sensor[i] if by_lane else np.int64(sensor[i])
             order[fill[g]] = i
             fill[g] += 1
+
+
+def _index_by(ins, lane, sensor, ns, n_keys, by_lane, dtype=np.int64):
+    """The points ``ins`` grouped by key = lane * ns + sensor (``by_lane``)
+    or sensor (a stable counting sort): group g is
+    ``order[starts[g]:starts[g + 1]]``, ascending (what
+    np.flatnonzero(ins & (key == g)) gives, for every g in one pass)."""
+    starts = _group_starts(ins, lane, sensor, ns, n_keys, by_lane)
+    order = np.empty(int(starts[-1]), dtype)
+    _group_fill(ins, lane, sensor, ns, by_lane, starts, order)
     return starts, order
 
 
 class _Groups:
-    """A structure's points by sensor, and by lane and sensor (indices
-    into its point arrays, ascending)."""
+    """A structure's points by sensor (int32) and by lane and sensor
+    (indices into its point arrays, ascending)."""
 
     def __init__(self, ins, lane, sensor, n_sensors):
         ns = max(int(n_sensors), int(sensor.max(initial=-1)) + 1, 1)
         self.ns = ns
         self.nl = int(lane.max(initial=0)) + 1
-        self._s = _index_by(ins, lane, sensor, ns, ns, False)
+        self._s = _index_by(ins, lane, sensor, ns, ns, False, np.int32)   # (a tunnel's millions)
         self._ls = _index_by(ins, lane, sensor, ns, self.nl * ns, True)
 
     def sensor(self, k):
@@ -1097,7 +1110,7 @@ class Analyser:
         chainage (once per structure: shared by its lanes)."""
         key = ("along", k)
         if key not in self._trees:
-            pk = groups.sensor(k).astype(np.int32)   # (a tunnel's millions)
+            pk = groups.sensor(k)
             self._trees[key] = (pk, AlongIndex(ov["sh"][pk], self._reach()))
         return self._trees[key]
 
