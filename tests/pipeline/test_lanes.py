@@ -99,6 +99,25 @@ def test_distractor_spots_are_not_lines():
     assert np.allclose(lm.bounds[:, :2], [3.0, -4.0], atol=0.01)
 
 
+def test_many_short_lines_keep_the_lane_model_narrow():
+    """A long drive accepts many line segments, a cross-section crosses a
+    few: the lane model holds as many columns as the widest cross-section
+    needs, and each line only over its own stretch."""
+    n = 6000
+    sh = np.arange(n) * 0.4
+    i = np.arange(n)
+    on = (i % 500) < 375                       # the left line: 150 m painted, 50 m not (> die_m)
+    scans = np.r_[i[on], i]
+    v = np.r_[np.full(int(on.sum()), 3.0), np.full(n, -4.0)]
+    lm = L.track_lines(sh, np.full(n, -15.0), np.full(n, 15.0), np.full(n, -2.7), np.full(n, 1.9),
+                       dict(scan=scans, v=v))
+    assert lm.bounds.shape[1] <= 4 and lm.lines.shape[1] <= 2
+    assert np.isfinite(lm.bounds[:, -1]).any() and np.isfinite(lm.lines[:, -1]).any()
+    mid = (i % 500 > 50) & (i % 500 < 320)
+    assert np.allclose(lm.bounds[mid, :2], [3.0, -4.0], atol=0.01)
+    assert np.all(lm.n_lanes[mid] == 1)
+
+
 def test_medians_match_pandas():
     """The running and grouped medians the tracker uses give pandas' numbers."""
     import pandas as pd
