@@ -43,8 +43,10 @@ class BatchResult:
 
 def _process_one(session_dir: str, out_dir: str, options: dict) -> BatchResult:
     """Worker task: process one session; user errors become a failed result."""
+    from arcs.pipeline.memory import tune_for_streaming
     from arcs.pipeline.process import ProcessOptions, process_session
 
+    tune_for_streaming()
     try:
         process_session(session_dir, out_dir, ProcessOptions(**options))
     except ArcsError as err:

@@ -27,8 +27,10 @@ def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_
                 model_spacing, force, quiet):
     """Process a recorded SESSION folder into clearances, a 3D model and a report."""
     from arcs.errors import ArcsError
+    from arcs.pipeline.memory import tune_for_streaming
     from arcs.pipeline.process import ProcessOptions, process_session
 
+    tune_for_streaming()
     quiet = quiet or bool((ctx.obj or {}).get("quiet"))
     if not model_spacing > 0:
         raise ArcsError(f"--model-spacing must be positive, got {model_spacing}")
