@@ -112,3 +112,24 @@ def test_decode_ok_exit_zero(tmp_path, rec):
     r = run("decode", rec, "--out", tmp_path / "x.csv")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "x.csv").read_text().startswith("host_time_ns,")
+
+
+def test_process_disk_full_is_one_line(tmp_path):
+    """The output disk filling up mid-run: one line naming the output, exit 2."""
+    code = (
+        "import errno, sys\n"
+        "import arcs.report.models as M\n"
+        "def full(self, *a, **k):\n"
+        "    raise OSError(errno.ENOSPC, 'No space left on device')\n"
+        "M.PlyWriter.write = full\n"
+        "from arcs.cli import main\n"
+        "main(sys.argv[1:])\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-c", code, "process", str(ROOT / "data" / "sample" / "tunnel-apb"),
+                        "--out", str(out), "--no-report", "--quiet"], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    # (the sample's own data warnings come before it)
+    errors = [ln for ln in r.stderr.splitlines() if not ln.startswith("WARNING ")]
+    assert errors == [f"arcs: error: {out}: No space left on device; the outputs there are incomplete"]

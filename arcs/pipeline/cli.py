@@ -7,6 +7,10 @@ import click
 
 __all__ = ["process_cmd"]
 
+import errno as _errno
+
+_ENV_ERRNOS = {_errno.ENOSPC, _errno.EDQUOT, _errno.EROFS, _errno.EACCES, _errno.EIO, _errno.ENOENT}
+
 
 @click.command("process")
 @click.argument("session", type=click.Path(file_okay=False, path_type=str))
@@ -38,7 +42,17 @@ def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_
                           chunk_seconds=chunk_seconds, mixed_filter=not no_mixed_filter,
                           quiet=quiet, force=force, model_spacing_m=model_spacing,
                           model_spacing_overhead_m=min(0.2, model_spacing))
-    res = process_session(session, out, opts)
+    try:
+        res = process_session(session, out, opts)
+    except OSError as err:
+        # the machine, not the input: a full disk, a read-only or vanished
+        # output folder.  One line naming where, no traceback.
+        if err.errno not in _ENV_ERRNOS:
+            raise
+        where = err.filename or out
+        rest = "the outputs there are incomplete" if str(where) == str(out) else \
+            f"the outputs in {out} are incomplete"
+        raise ArcsError(f"{where}: {err.strerror or err}; {rest}") from None
     if not quiet:
         n = len(res.results["structures"])
         click.echo(f"{res.results['session']}: {res.results['distance_m']:.1f} m, {n} structure(s), "
