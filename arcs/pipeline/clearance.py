@@ -447,7 +447,8 @@ class _PointStore:
         n = int(np.size(sh))
         if n == 0:
             return
-        s = np.asarray(sh) + np.asarray(fields["ds"])
+        # (the extent from the values as stored: ds in float32)
+        s = np.asarray(sh, np.float64) + np.asarray(fields["ds"], np.float32)
         lo, hi = float(s.min()), float(s.max())
         del s
         nbytes = sum(n * np.dtype(dtype).itemsize for _name, dtype in _OV_FIELDS)
