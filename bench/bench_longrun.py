@@ -25,9 +25,13 @@ then cached); the 1200 s drive from the same scene gives the slope of peak
 RSS against drive time.  ``--quick``: 20 s and 60 s, no baseline.
 
 The 10-minute drive (the real-time factor target) runs three times, and
-the baseline's three times interleaved with them: the best of each three is
+the baseline three times after all of ours: the best of each three is
 reported (a shared virtual machine's noise is all upwards), with the median
-beside it.
+beside it.  (Interleaved, every run of ours followed a baseline run that had
+just freed 3 GB, and ran 1-2 s slower than the same code run after its own:
+on this VM memory a process frees is expensive for the next one to fault in
+again.  The 20-minute and 1-hour drives, which followed no baseline run, ran
+at 56x and 51x in that same interleaved benchmark.)
 
 Targets (issue 7): >= 50x real time on one core; peak RSS < 2 GB at 1 h.
 """
@@ -278,20 +282,13 @@ def run(quick: bool = False) -> None:
     base = None if quick else baseline_tree()
     print(f"  warm-up run on the {WARMUP_S:.0f} s drive (numba cache) ...", flush=True)
     process(warm)
-    if base is not None:
-        process(warm, code=base, tag="-baseline")
     rows = []
     base_runs = []
     for sess in sessions:
         f = _facts(sess)
         for k, (hz, nb) in sorted(f["scanners"].items()):
             print(f"  {sess.name}: {k} {hz:g} Hz x {nb} beams")
-        runs = []
-        for i in range(repeats if f["duration_s"] == d10 else 1):
-            runs.append(process(sess))
-            if base is not None and f["duration_s"] == d10:
-                print(f"  baseline {base.name}, run {i + 1} of {repeats} ...", flush=True)
-                base_runs.append(process(sess, code=base, tag="-baseline"))
+        runs = [process(sess) for _ in range(repeats if f["duration_s"] == d10 else 1)]
         r = min(runs, key=lambda x: x["wall_s"])
         if len(runs) > 1:
             r = dict(r, walls=sorted(x["wall_s"] for x in runs))
@@ -300,6 +297,11 @@ def run(quick: bool = False) -> None:
             print(f"    (best of {len(runs)} runs; wall of each: "
                   f"{', '.join(f'{w:.1f}' for w in r['walls'])} s, median {r['walls'][len(runs) // 2]:.1f} s)")
         rows.append((f, r))
+    if base is not None:
+        s10 = next(sess for sess in sessions if _facts(sess)["duration_s"] == d10)
+        print(f"  baseline {base.name}: warm-up, then {repeats} runs on the {d10:.0f} s drive ...", flush=True)
+        process(warm, code=base, tag="-baseline")
+        base_runs = [process(s10, code=base, tag="-baseline") for _ in range(repeats)]
     if any("killed_at_s" in r for _f, r in rows):
         print(f"\n  a run passed the {RSS_LIMIT_GB:g} GB RSS guard: the 1-hour peak RSS is "
               f"above that")
