@@ -259,25 +259,15 @@ class _Groups:
         g = ln * self.ns + k
         return order[starts[g]:starts[g + 1]] if 0 <= ln < self.nl and k < self.ns else order[:0]
 
+    def top_lane(self):
+        """The highest lane number (> 0) holding points, 0 if none."""
+        return max((ln for ln in range(1, self.nl) if self.lane_count(ln)), default=0)
+
     def lane_count(self, ln):
         starts, _order = self._ls
         if not 0 <= ln < self.nl:
             return 0
         return int(starts[(ln + 1) * self.ns] - starts[ln * self.ns])
-
-
-@njit(cache=True)
-def _lanes_present(lane, ins):
-    """Sorted lane numbers (> 0) of the points ``ins``."""
-    top = 0
-    for i in range(lane.size):
-        if ins[i] and lane[i] > top:
-            top = lane[i]
-    seen = np.zeros(top + 1, np.bool_)
-    for i in range(lane.size):
-        if ins[i] and lane[i] > 0:
-            seen[lane[i]] = True
-    return np.flatnonzero(seen)
 
 
 def _s_of(ov, idx):
@@ -1192,12 +1182,12 @@ class Analyser:
         ov = {key: arr[a:b] for key, arr in ov.items()}
         ins = ins[a:b]
         self._trees = {}      # trees are keyed by indices into this structure's points
-        lanes_here = _lanes_present(ov["lane"], ins)
         groups = _Groups(ins, ov["lane"], ov["sensor"], len(self.sensors))
         # the lanes of the road here: from the lane model over the structure
+        # (else the highest lane its points lie in)
         rows = (lm.sh >= s0 - 1) & (lm.sh <= s1 + 1)
         nl = lm.n_lanes[rows]
-        n_lanes = int(np.max(nl)) if nl.size else int(lanes_here.max(initial=0))
+        n_lanes = int(np.max(nl)) if nl.size else groups.top_lane()
         entry = dict(id=sid, kind=st["kind"], start_chainage_m=round(s0, 3),
                      end_chainage_m=round(s1, 3), lanes=[])
         det = dict(id=sid, kind=st["kind"], start_chainage_m=s0, end_chainage_m=s1, lanes=[],

@@ -3,11 +3,11 @@
 
 from __future__ import annotations
 
+import errno as _errno
+
 import click
 
 __all__ = ["process_cmd"]
-
-import errno as _errno
 
 _ENV_ERRNOS = {_errno.ENOSPC, _errno.EDQUOT, _errno.EROFS, _errno.EACCES, _errno.EIO, _errno.ENOENT}
 

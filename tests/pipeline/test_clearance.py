@@ -80,6 +80,19 @@ def test_noisy_minimum_is_not_biased_low():
     assert abs(got[2]["clearance_m"] - truth["lanes"][1]["clearance_m"]) < 0.015
 
 
+def _object_over_lane2(pole, seed, x_lo, x_hi):
+    """One object hanging over lane 2 (Scene ``poles`` entry): lane 2's
+    result and truth, checked that the truth minimum is the object's and
+    that the result finds it within 1 m; and the clouds."""
+    sc = Scene(poles=(pole,), lane_change=(70, 110, -3.5), length_m=150, seed=seed)
+    res, truth, clouds = _run(sc)
+    t2 = truth["lanes"][1]
+    assert x_lo < t2["x"] < x_hi                       # the truth minimum is the object
+    got = _check_against_truth(res, truth)[2]
+    assert abs(got["chainage_m"] - t2["x"]) < 1.0
+    return got, t2, clouds
+
+
 def test_thin_pole_seen_by_one_scan_is_not_biased_high():
     # a 0.2 m x 0.1 m pole hanging 0.22 m below the deck over lane 2: one
     # profile scan hits it (bottom face, then the beams climbing its side a
@@ -87,19 +100,13 @@ def test_thin_pole_seen_by_one_scan_is_not_biased_high():
     # side's beams is biased high; the bottom's beams alone are not
     errs = []
     for seed in range(4):
-        sc = Scene(poles=((55.5, 55.7, -2.45, -2.55, 4.38),), lane_change=(70, 110, -3.5),
-                   length_m=150, seed=seed)
-        res, truth, clouds = _run(sc)
+        got, t2, clouds = _object_over_lane2((55.5, 55.7, -2.45, -2.55, 4.38), seed, 55.45, 55.75)
         P = clouds["lms111"]
         xt = P.extra["xyz_true"]
         on_pole = P.valid & ~P.extra["hit_road"] & (np.abs(xt[..., 1] + 2.5) <= 0.051) & \
             (xt[..., 0] > 55.45) & (xt[..., 0] < 55.75)
         assert np.unique(np.nonzero(on_pole)[0]).size == 1 and on_pole.sum() >= 4
-        t2 = truth["lanes"][1]
-        assert 55.45 < t2["x"] < 55.75                     # the truth minimum is the pole's bottom
-        got = _check_against_truth(res, truth)[2]
         assert got["sensor"] == "lms111"
-        assert abs(got["chainage_m"] - t2["x"]) < 1.0
         # a few beams of one scan: the uncertainty is that of a single point
         assert got["uncertainty_m"] >= 0.008
         errs.append(got["clearance_m"] - t2["clearance_m"])
@@ -113,13 +120,7 @@ def test_flat_plate_seen_by_one_scan_is_fitted_as_a_surface():
     # low), and the plate's end (a side climbing) stays a thin object
     errs = []
     for seed in range(3):
-        sc = Scene(poles=((55.5, 55.6, -1.0, -3.8, 4.38),), lane_change=(70, 110, -3.5),
-                   length_m=150, seed=seed)
-        res, truth, _ = _run(sc)
-        t2 = truth["lanes"][1]
-        assert 55.45 < t2["x"] < 55.65
-        got = _check_against_truth(res, truth)[2]
-        assert abs(got["chainage_m"] - t2["x"]) < 1.0
+        got, t2, _ = _object_over_lane2((55.5, 55.6, -1.0, -3.8, 4.38), seed, 55.45, 55.65)
         errs.append(got["clearance_m"] - t2["clearance_m"])
     assert abs(np.mean(errs)) < 0.004, errs
 
