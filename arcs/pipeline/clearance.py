@@ -15,7 +15,10 @@ finds the structures and measures every lane:
    thin object seen by a few beams of one scan (a hanging pole: beams of
    the same scan climb its side above it) is fitted from its own height
    with a window one sigma high, so the side does not pull it up, and
-   carries a single beam's uncertainty;
+   carries a single beam's uncertainty.  A lowest point with no neighbour
+   within a beam spacing (at least ``support_m``; far from the scanner
+   ``support_beams`` spacings at its range) is an isolated echo and must be
+   confirmed by its neighbourhood;
 3. the road under it is a local fit of the road points (and of the wheel
    contact points from the trajectory in the profile scanner's blind
    sector), evaluated on the same plumb line;
@@ -77,6 +80,7 @@ DEFAULTS = dict(
     road_unseen_per_m=0.01,  # road height sigma per m from the nearest road point or wheel track
     min_fit_pts=3,
     support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours
+    support_beams=1.6,       # ... or this many beam spacings at its range (plus 2 sigma), if more
     sparse_pts=6,            # fewer points than this in a fit: add their spread to its sigma
     sparse_k_up=1.0,         # window above a thin object's lowest point (sigma): its bottom, not its side
     same_scan_m=0.02,        # points this close along are of the same scan (a side above a point)
@@ -678,6 +682,7 @@ class Analyser:
         self.n_xs = 0
         self.sig_road = []
         self._last_section = None   # (t, [c0, c1, c2, left, right]) carried to the next chunk
+        self.steps: dict[str, float] = {}   # angular step of every scanner (rad)
 
     # ------------------------------------------------------------------
     def _sensor_index(self, sid, role):
@@ -788,6 +793,11 @@ class Analyser:
         for sid, c in clouds.items():
             role = c.role
             k = self._sensor_index(sid, role)
+            if sid not in self.steps:
+                phi = np.asarray(c.angle_rad, float)
+                phi = phi[0] if phi.ndim == 2 else phi
+                d = np.abs(np.diff(phi[np.isfinite(phi)]))
+                self.steps[sid] = float(np.median(d)) if d.size else 0.0
             if sec_t.size == 0:
                 continue
             r_coef, r_left, r_right = section_rows(c)
@@ -1124,21 +1134,25 @@ class Analyser:
         # edge) is a real surface even if it is the only point that low: its
         # window starts at its own height.  An isolated echo has no support
         # and must be confirmed by the neighbourhood.  (The points within
-        # support_m in 3D are found through the fit's 2D tree: they lie
-        # inside its ellipse of radius support_m * |(1/rs, 1/rv)|.)
-        r_sup = o["support_m"]
+        # the support radius r in 3D are found through the fit's 2D tree:
+        # they lie inside its ellipse of radius r * |(1/rs, 1/rv)|.)
         q_s, q_v, q_h = ov["sh"][q_idx], ov["v"][q_idx], ov["h"][q_idx]
+        # the next beam of the same scan lies a beam spacing away (range x
+        # angular step, more on a surface seen obliquely) and the range
+        # noise of both apart: far from the scanner that is more than
+        # support_m (an LMS111 beam at 4.6 m: 4-6 cm)
+        r_sup = self._support_radius(k, q_v, q_h)
         counts, nb = tree.query_csr(np.c_[q_s / rs, q_v / rv],
-                                    r_sup * np.hypot(1 / rs, 1 / rv) * (1 + 1e-9))
+                                    float(r_sup.max(initial=o["support_m"])) * np.hypot(1 / rs, 1 / rv) * (1 + 1e-9))
         n_q = counts.size
         qi = np.repeat(np.arange(n_q), counts)
         d2 = (P_s[nb] - q_s[qi]) ** 2 + (P_v[nb] - q_v[qi]) ** 2 + (P_h[nb] - q_h[qi]) ** 2
-        sup = np.bincount(qi[d2 <= r_sup * r_sup], minlength=n_q) - 1
+        sup = np.bincount(qi[d2 <= r_sup[qi] ** 2], minlength=n_q) - 1
         # a side climbing from the point: beams of the same scan straight
         # above it (within support_m across), higher than the noise spread
         # (two of them: one is a noise pair now and then)
         dh = P_h[nb] - q_h[qi]
-        up = (np.abs(P_s[nb] - q_s[qi]) <= o["same_scan_m"]) & (np.abs(P_v[nb] - q_v[qi]) <= r_sup) & \
+        up = (np.abs(P_s[nb] - q_s[qi]) <= o["same_scan_m"]) & (np.abs(P_v[nb] - q_v[qi]) <= o["support_m"]) & \
             (dh > 2.0 * sig) & (dh <= o["side_max_m"])
         side = np.bincount(qi[up], minlength=n_q) >= 2
         supported = sup >= 2
@@ -1377,12 +1391,34 @@ class Analyser:
             entry["boundary_inferred"] = True
         return entry, lane_det, seen
 
+    def _support_radius(self, k, q_v, q_h):
+        """Per query, the 3D radius within which the next beams of its scan
+        on the same surface lie: support_m, or beyond it support_beams beam
+        spacings at the query's range plus two range sigmas."""
+        o = self.o
+        name = self.sensors[k]
+        step = self.steps.get(name, 0.0)
+        o_v, o_h = self._sensor_vh(k)
+        rng = np.hypot(np.asarray(q_v, float) - o_v, np.asarray(q_h, float) - o_h)
+        role = self.roles[name]
+        sig = _opt(o, "sigma", role)
+        # at most what the along-index reaches (see _reach): the fit's ellipse
+        rs, rv = _opt(o, "fit_rad_s", role), _opt(o, "fit_rad_v", role)
+        cap = max(o["support_m"], rs / np.hypot(1.0, rs / rv))
+        return np.clip(o["support_beams"] * step * rng + 2.0 * sig, o["support_m"], cap)
+
     def _sensor_v(self, k):
         """Lateral lever of sensor k (m, vehicle y, left +)."""
+        return self._sensor_vh(k)[0]
+
+    def _sensor_vh(self, k):
+        """Lateral and vertical lever of sensor k (m): where its beams start
+        in the (v, h) plane of the path, within the vehicle's roll."""
         try:
-            return float(self.session.sensor(self.sensors[k]).lever_arm_m[1])
+            lever = self.session.sensor(self.sensors[k]).lever_arm_m
+            return float(lever[1]), float(lever[2])
         except Exception:     # sessions built in tests without the sensor
-            return 0.0
+            return 0.0, 2.3
 
     def _unc(self, role, se_fit, se_road, gap, lever_v):
         o = self.o

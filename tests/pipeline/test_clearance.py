@@ -167,3 +167,43 @@ def test_no_structure_no_entries():
     res, _, _ = _run(sc)
     assert res.structures == []
     assert res.lanes["offsets_m"].shape[0] > 100
+
+
+def _one_scan_pole(gap_m):
+    """Overhead points (ov dict) of three profile scans 0.28 m apart under a
+    crossbar (underside 4.56 m above the path): the middle one also hits a
+    hanging pole 4.2 m across from the scanner, whose lowest beam lies just
+    above the pole's bottom edge (4.34 m) and whose next beam lies
+    ``gap_m`` above it (the beam spacing there, about 4.5 cm, and range
+    noise); index 0 is that lowest beam, index 1 a lone echo 10 cm under the
+    crossbar with nothing above it."""
+    step = np.radians(0.5)                     # LMS111, at (v, h) = (-0.45, 2.30)
+    face = -4.64
+    h_face = 4.34 + np.r_[0.0, gap_m + 0.045 * np.arange(4)]        # climbing the pole's side
+    pts = [(10.0, face, h_face[0]), (10.28, -3.0, 4.46)]
+    pts += [(10.0, face + 0.004 * (-1) ** i, h) for i, h in enumerate(h_face[1:])]
+    for s in (9.72, 10.0, 10.28):                                     # the crossbar's underside
+        for v in np.linspace(-2.5, -6.0, 60):
+            if not (s == 10.0 and -4.74 <= v <= face):               # the pole hides it there
+                pts.append((s + 0.001 * np.sin(v), v, 4.56))
+    p = np.array(pts)
+    ov = dict(sh=p[:, 0], v=p[:, 1].astype(np.float32), h=p[:, 2].astype(np.float32))
+    return ov, step
+
+
+@pytest.mark.parametrize("gap_m", [0.045, 0.064])
+def test_far_pole_lowest_beam_is_its_bottom_not_an_isolated_echo(gap_m):
+    # 4.2 m across, an LMS111's next beam up a pole's side lies 4-6 cm from
+    # the lowest one (0.5 deg at 4.7 m range, plus the range noise of both):
+    # more than the 6 cm that supports a point near the scanner.  The lowest
+    # beam is still the pole's (it has its side above it), not a lone echo
+    # to discard; the lone echo under the crossbar still is
+    clouds, traj, _ = synthetic_survey(Scene(length_m=40))
+    an = Analyser(fake_session(), traj)
+    an.sensors, an.roles, an._trees = ["lms111"], {"lms111": "profile"}, {}
+    ov, an.steps["lms111"] = _one_scan_pole(gap_m)
+    n = ov["sh"].size
+    a, se, nn, rms, tree, thin = an._fit_sensor(0, np.arange(n), np.arange(n), ov)
+    assert thin[0] and a[0] == pytest.approx(4.34, abs=0.002)
+    assert np.nanmin(a) == pytest.approx(4.34, abs=0.002)        # the pole's bottom is the lowest
+    assert not np.isfinite(a[1]) or a[1] > 4.5                    # the lone echo is not a surface
