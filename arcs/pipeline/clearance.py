@@ -32,6 +32,15 @@ finds the structures and measures every lane:
    distance from the nearest road point or wheel track where the road was
    not seen, and half the refit's change.
 
+A profile scanner mounted with its blind sector toward one side (rolled to
+look over the roof) never sees the road there (:func:`unseen_road_sides`,
+from the mounting): overhead points on that side count up to
+``open_side_m`` across, the vehicle's lane border there is inferred at the
+lane width, the road under it is the line through the wheel contacts
+extended (met with the scanned road beyond the other wheel) with an
+uncertainty growing with the distance from the wheel track, lanes beyond
+it are not invented, and the structure says ``unseen_road_side``.
+
 Lanes: the profile scanner's blind sector straight down hides the lines of
 the lane the vehicle drives in.  A boundary never seen is inferred from the
 lane width (Eq. 11) and flagged (``boundary_inferred``), never where the road
@@ -56,7 +65,7 @@ from arcs.pipeline import structures as _structures
 from arcs.pipeline.neighbours import AlongIndex, SweepIndex
 from arcs.pipeline.types import CLS_MARKING, CLS_OVERHEAD, SensorCloud, Trajectory
 
-__all__ = ["Analyser", "Analysis", "write_details", "DEFAULTS"]
+__all__ = ["Analyser", "Analysis", "write_details", "DEFAULTS", "unseen_road_sides"]
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +97,10 @@ DEFAULTS = dict(
     refit_grow=2.0,          # the minimum's refit neighbourhood, x the fit neighbourhood
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
     posted_match_m=150.0,
+    # a side of the road the profile scanner's mounting cannot see (its blind
+    # sector covers it): overhead points this far across on that side still
+    # count; the road under them is the wheel tracks' extended
+    open_side_m=9.0,
     road_near_m=15.0,         # road points kept this close (along) to overhead points
     overhead_budget_mb=64.0,   # overhead points held in memory; past it they wait on disk
     scratch_dir=None,          # where they wait (default: the system's temporary folder)
@@ -308,6 +321,34 @@ def _bin_min(sh, ds, h, ins, lane, ln, s0, width):
         if not low[b] < np.inf:
             low[b] = np.nan
     return low
+
+
+def unseen_road_sides(rot, angle_rad, height_m: float, near_m: tuple = (1.0, 8.0),
+                      min_beams: int = 3) -> tuple[str, ...]:
+    """The sides of the road a profile scanner cannot see from its mounting.
+
+    A 270 deg scanner mounted with its blind sector toward one side (rolled,
+    to look over the vehicle's roof) never sees the road there: no beam
+    reaches the road between ``near_m`` across from it on that side (from
+    ``height_m`` above it, a flat road).  Returns the unseen sides,
+    ``("left",)``, ``("right",)``, both or none; none when the mounting is
+    not known.
+    """
+    if rot is None:
+        return ()
+    phi = np.asarray(angle_rad, float)
+    phi = phi[0] if phi.ndim == 2 else phi
+    phi = phi[np.isfinite(phi)]
+    d = np.asarray(rot, float) @ np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)])
+    dy, dz = d[1], d[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = np.where(dz < 0, height_m * np.abs(dy) / -dz, np.inf)   # across, where it meets the road
+    sides = []
+    for name, sign in (("left", 1.0), ("right", -1.0)):
+        seen = (sign * dy > 0) & (reach >= near_m[0]) & (reach <= near_m[1])
+        if np.count_nonzero(seen) < min_beams:
+            sides.append(name)
+    return tuple(sides)
 
 
 def _release_memory() -> None:
@@ -682,6 +723,7 @@ class Analyser:
         self.n_xs = 0
         self.sig_road = []
         self._last_section = None   # (t, [c0, c1, c2, left, right]) carried to the next chunk
+        self.unseen_sides: tuple[str, ...] | None = None   # see unseen_road_sides
         self.steps: dict[str, float] = {}   # angular step of every scanner (rad)
 
     # ------------------------------------------------------------------
@@ -721,6 +763,13 @@ class Analyser:
             raise ConfigError(f"{where}: clearance analysis needs a scanner with role 'profile'")
         P = prof[0]
         fr = self.frame
+        if self.unseen_sides is None:
+            self.unseen_sides = unseen_road_sides(self._rotation(P.sensor), P.angle_rad,
+                                                  self._lever_h(P.sensor))
+            if self.unseen_sides:
+                log.warning("%s: mounted so that it never sees the road on the %s of the vehicle; "
+                            "lanes beyond the one driven there are not surveyed", P.sensor,
+                            " and ".join(self.unseen_sides))
 
         def core_of(c):
             t0 = c.t[:, 0] if c.t.ndim == 2 else c.t
@@ -786,7 +835,13 @@ class Analyser:
             ct0 = c.t[:, 0] if c.t.ndim == 2 else c.t
             i = np.clip(np.searchsorted(sec_t, ct0, side="right") - 1, 0, sec_t.size - 1)
             r = sec[i]
-            return np.ascontiguousarray(r[:, :3]), np.ascontiguousarray(r[:, 3]), np.ascontiguousarray(r[:, 4])
+            left, right = r[:, 3], r[:, 4]
+            # a side the scanner cannot see: the road's extent there is unknown
+            if "left" in self.unseen_sides:
+                left = np.fmax(left, o["open_side_m"])
+            if "right" in self.unseen_sides:
+                right = np.fmin(right, -o["open_side_m"])
+            return np.ascontiguousarray(r[:, :3]), np.ascontiguousarray(left), np.ascontiguousarray(right)
 
         # ---- every scanner: overhead points -----------------------------
         self._add_coverage(clouds, t_core, scans)
@@ -916,7 +971,8 @@ class Analyser:
             raise ConfigError(f"{where}: clearance analysis: chunks must be given in time order")
         cand = dict(scan=self.ln.get("xs", int), v=self.ln.get("v"))
         lm = _lanes.track_lines(xs["sh"], xs["right"], xs["left"], xs["blind_lo"], xs["blind_hi"],
-                                cand, lane_w_m=o["lane_width_m"], delta_m=o["lane_delta_m"])
+                                cand, lane_w_m=o["lane_width_m"], delta_m=o["lane_delta_m"],
+                                unseen=self.unseen_sides or ())
         self.lane_model = lm
         self._trees = {}
         offs = lm.offsets()
@@ -1051,12 +1107,27 @@ class Analyser:
         tw = 0.5 * o["track_m"]
         anchors = np.stack([xs["blind_lo"][r] - 0.05, np.full(sh.size, -tw),
                             np.full(sh.size, tw), xs["blind_hi"][r] + 0.05], axis=1)
+        # a side the scanner cannot see has no road anchor: beyond the
+        # wheels the road there is the wheel contacts' line extended (the
+        # road under the wheels), met with the scanned road beyond the
+        # other wheel
+        far = np.zeros(4, bool)
+        unseen = self.unseen_sides or ()
+        if "right" in unseen:
+            anchors[:, 0], far[0] = -1e6, True
+            anchors[:, 3] = np.maximum(anchors[:, 3], tw + 0.1)
+        if "left" in unseen:
+            anchors[:, 3], far[3] = 1e6, True
+            anchors[:, 0] = np.minimum(anchors[:, 0], -tw - 0.1)
         anchors.sort(axis=1)
         ah = np.empty_like(anchors)
         ase = np.empty_like(anchors)
         for k in range(anchors.shape[1]):       # four anchors, each vectorised
             which = "wheel" if k in (1, 2) else "road"
             pts = self.wheel_pts if which == "wheel" else self.road_pts
+            if far[k]:
+                ah[:, k], ase[:, k] = np.nan, np.nan
+                continue
             hk, sek, _, _ = _road.local_fit(sh, anchors[:, k], *pts, o["road_rad_s"],
                                              o["road_rad_v"] * 2, self.sigma_road_pt,
                                              tree=self._blind_tree(which, pts), k_up=3, k_down=3,
@@ -1228,6 +1299,10 @@ class Analyser:
             det["lanes"].append(lane_det)
             road_seen[str(ln)] = seen
         entry["road_seen"] = road_seen
+        if self.unseen_sides:
+            # the profile scanner could not see the road on this side: lanes
+            # beyond the vehicle's own there were not surveyed
+            entry["unseen_road_side"] = "both" if len(self.unseen_sides) == 2 else self.unseen_sides[0]
         cc = [le.get("cross_check") for le in entry["lanes"]
               if le.get("cross_check") and le["cross_check"]["seen_by_both"]]
         if cc:
@@ -1406,6 +1481,19 @@ class Analyser:
         rs, rv = _opt(o, "fit_rad_s", role), _opt(o, "fit_rad_v", role)
         cap = max(o["support_m"], rs / np.hypot(1.0, rs / rv))
         return np.clip(o["support_beams"] * step * rng + 2.0 * sig, o["support_m"], cap)
+
+    def _rotation(self, sid):
+        """R_vehicle_from_sensor of a scanner from the session (None if unknown)."""
+        try:
+            return self.session.sensor(sid).rotation
+        except Exception:     # sessions built in tests without the sensor
+            return None
+
+    def _lever_h(self, sid) -> float:
+        try:
+            return float(self.session.sensor(sid).lever_arm_m[2])
+        except Exception:
+            return 2.3
 
     def _sensor_v(self, k):
         """Lateral lever of sensor k (m, vehicle y, left +)."""

@@ -476,7 +476,7 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 delta_m: float = 0.6, ext_m: float = 12.0, edge_tol_m: float = 1.0,
                 max_tracks: int = 64, infer_hidden: bool = True, straddle_m: float = 0.8,
                 smooth_m: float = 2.0,
-                straddle_len_m: float = 30.0) -> LaneModel:
+                straddle_len_m: float = 30.0, unseen: tuple = ()) -> LaneModel:
     """Track line candidates along the drive and give every cross-section
     its lane boundaries.
 
@@ -497,6 +497,10 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     edge_tol_m : the outermost line is the road's edge line when it lies
         within this distance of the road edge; otherwise the road edge is
         the border.
+    unseen : sides of the road ("left", "right") the scanner's mounting
+        cannot see (:func:`arcs.pipeline.clearance.unseen_road_sides`): where
+        the seen road ends there is no road edge, and the border of the
+        vehicle's lane on that side is inferred at the lane width.
     """
     sc_sh = np.asarray(sc_sh, float)
     blind_lo = np.asarray(blind_lo, float)
@@ -602,12 +606,23 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         with np.errstate(invalid="ignore"):
             near_r = _nanmax_rows(np.where(M < 0, M, np.nan)) if M.size else np.full(n, np.nan)
             near_l = -_nanmax_rows(np.where(M > 0, -M, np.nan)) if M.size else np.full(n, np.nan)
+            # on a side the scanner cannot see, from the other side's border
+            # where no line is seen there either
+            if "left" in unseen:
+                near_r = np.where(np.isfinite(near_r), near_r, re)
+            if "right" in unseen:
+                near_l = np.where(np.isfinite(near_l), near_l, le)
             k = np.ceil((straddle_m - near_r) / lane_w_m)
             hid_l = near_r + k * lane_w_m
-            hid_l = np.where(~left_is_line & (hid_l < blind_hi + 0.1), hid_l, np.nan)
+            hid_l = np.where(~left_is_line & (("left" in unseen) | (hid_l < blind_hi + 0.1)), hid_l, np.nan)
             k = np.ceil((near_l + straddle_m) / lane_w_m)
             hid_r = near_l - k * lane_w_m
-            hid_r = np.where(~right_is_line & (hid_r > blind_lo - 0.1), hid_r, np.nan)
+            hid_r = np.where(~right_is_line & (("right" in unseen) | (hid_r > blind_lo - 0.1)), hid_r, np.nan)
+    # where the scanner cannot see, the seen road's end is not the road's edge
+    if "left" in unseen:
+        le = np.full(n, np.nan)
+    if "right" in unseen:
+        re = np.full(n, np.nan)
     left_col = np.where(left_is_line, np.nan, np.where(np.isfinite(hid_l), hid_l, le))
     right_col = np.where(right_is_line, np.nan, np.where(np.isfinite(hid_r), hid_r, re))
     B = np.concatenate([left_col[:, None], M, right_col[:, None]], axis=1)

@@ -387,6 +387,12 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                                 f"{units.height(min_m)}")
         elif min_m is None:
             status = "none"
+        unseen = s.get("unseen_road_side")
+        if unseen:
+            where = "either side" if unseen == "both" else f"the {unseen}"
+            cautions.append(f"{name} (structure {sid}): the profile scanner's mounting does not see the road "
+                            f"on {where} of the vehicle; lanes beyond the one driven on that side were not "
+                            f"surveyed and are not reported")
         lane_rows = []
         for ln in lanes:
             c = _fnum(ln["clearance_m"])

@@ -200,6 +200,20 @@ def test_within_two_sigma_of_posted_is_a_caution(make):
     assert "within 2σ of the posted 4.400 m" in top
 
 
+def test_unseen_road_side_is_a_caution(tmp_path):
+    # arcs process marks a structure under which the profile scanner could
+    # not see one side of the road (its mounting): the report says so
+    out = make_output(tmp_path, with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    res["structures"][0]["unseen_road_side"] = "right"
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    top = _alerts((out / "report.html").read_text(encoding="utf-8"))
+    (line,) = [li for li in top.split("<li>") if "does not see the road" in li]
+    assert "(structure 1): the profile scanner's mounting does not see the road on the right" in \
+        line.replace("&#39;", "'")
+
+
 def test_posted_value_from_results_json(tmp_path):
     """arcs process attaches the posted sign to a structure (name, posted_clearance_m): the report uses it."""
     out = make_output(tmp_path, with_session=False)
