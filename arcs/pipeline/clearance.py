@@ -15,10 +15,11 @@ finds the structures and measures every lane:
    thin object seen by a few beams of one scan (a hanging pole: beams of
    the same scan climb its side above it) is fitted from its own height
    with a window one sigma high, so the side does not pull it up, and
-   carries a single beam's uncertainty.  A lowest point with no neighbour
-   within a beam spacing (at least ``support_m``; far from the scanner
-   ``support_beams`` spacings at its range) is an isolated echo and must be
-   confirmed by its neighbourhood;
+   carries a single beam's uncertainty.  A lowest point with fewer than
+   two neighbours within a beam spacing (at least ``support_m``; far from
+   the scanner ``support_beams`` spacings at its range), and none there at
+   its own height (two level beams: a thin sign's edge cut over a few cm),
+   is an isolated echo and must be confirmed by its neighbourhood;
 3. the road under it is a local fit of the road points (and of the wheel
    contact points from the trajectory in the profile scanner's blind
    sector), evaluated on the same plumb line;
@@ -90,6 +91,7 @@ DEFAULTS = dict(
     min_fit_pts=3,
     support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours
     support_beams=1.6,       # ... or this many beam spacings at its range (plus 2 sigma), if more
+    level_k=2.0,             # ... or 1 neighbour there at its height within this many sigma (0: off)
     sparse_pts=6,            # fewer points than this in a fit: add their spread to its sigma
     sparse_k_up=1.0,         # window above a thin object's lowest point (sigma): its bottom, not its side
     same_scan_m=0.02,        # points this close along are of the same scan (a side above a point)
@@ -1226,7 +1228,14 @@ class Analyser:
         up = (np.abs(P_s[nb] - q_s[qi]) <= o["same_scan_m"]) & (np.abs(P_v[nb] - q_v[qi]) <= o["support_m"]) & \
             (dh > 2.0 * sig) & (dh <= o["side_max_m"])
         side = np.bincount(qi[up], minlength=n_q) >= 2
-        supported = sup >= 2
+        # two beams side by side at one height (within the noise) are a
+        # surface too: the bottom edge of a sign panel that the scan plane
+        # cuts over a few cm only (the panel is thin along the road).  Two
+        # stray echoes (rain, dust) do not line up like that; the beams of
+        # a mixed edge lie along the rays, at different heights.
+        near = d2 <= r_sup[qi] ** 2
+        level = np.bincount(qi[near & (np.abs(dh) <= o["level_k"] * sig)], minlength=n_q) - 1
+        supported = (sup >= 2) | (level >= 1)
         start = np.where(supported, ov["h"][q_idx] + sig, np.nan)
         a, se, nn, rms = _road.local_fit(ov["sh"][q_idx], ov["v"][q_idx], P_s, P_v, P_h, rs, rv, sig,
                                           tree=tree, min_n=1, start=start)
