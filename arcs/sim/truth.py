@@ -351,6 +351,45 @@ class Truth:
         q = rowpt - self.origin_world
         return self.chainage_of(q[:, 0], q[:, 1], q[:, 2]), rowmin
 
+    def tied_offsets(self, sid: int, lane: int, chainage_m: float, ref: float,
+                     tol_m: float = 0.005, half_m: float = 1.0, ds: float = 0.05,
+                     du: float = 0.01) -> np.ndarray:
+        """Offsets across a lane (from the left border, m) of the places
+        whose true clearance is within ``tol_m`` of ``ref``, in the
+        cross-sections within ``half_m`` of ``chainage_m`` (only structure
+        ``sid``'s surfaces count).
+
+        A level underside has no single place of its minimum across the lane
+        either: a measured minimum at any of these offsets is in the right
+        place.  Empty where none is.
+        """
+        w = self.world
+        j = next((k for k, st in enumerate(w.structures) if st.id == sid), None)
+        if j is None:
+            raise KeyError(sid)
+        st = w.structures[j]
+        ov = [sl for sl in st.slabs if sl.overhead]
+        if not ov:
+            return np.zeros(0)
+        xa, xb = min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+        b = self.lane_bounds
+        u0, u1 = b[lane - 1], b[lane]
+        # the road's s of the cross-sections near the chainage (the lane's
+        # middle line mapped to chainages)
+        xi = np.arange(xa, xb + ds, ds)
+        pm = w.road_point(st.s0 + xi, np.full(xi.size, 0.5 * (u0 + u1))) - self.origin_world
+        cm = self.chainage_of(pm[:, 0], pm[:, 1], pm[:, 2])
+        xi = xi[np.abs(cm - chainage_m) <= half_m]
+        if xi.size == 0:
+            return np.zeros(0)
+        uu = np.arange(u0, u1 + du, du)
+        S, U = np.meshgrid(st.s0 + xi, uu, indexing="ij")
+        p = w.road_point(S.ravel(), U.ravel())
+        zu, kk = w.underside(p[:, 0], p[:, 1])
+        mine = (kk >= 0) & (w.slab_struct[np.maximum(kk, 0)] == j)
+        clr = np.where(mine, zu - p[:, 2], np.inf).reshape(S.shape)
+        return np.unique(U[clr <= ref + tol_m])
+
     def tied_chainages(self, sid: int, lane: int, tol_m: float = 0.005,
                        ref: float | None = None) -> np.ndarray:
         """Chainages of the cross-sections of a lane (:meth:`lane_profile`)

@@ -271,6 +271,14 @@ def run_session(session_dir, out_dir, options=None, mixed_filter=True):  # pragm
     return res, got.get("an"), got.get("res")
 
 
+def _d_offset(tr, sid, lane, fl, ref, tie_m):
+    """Distance (m) of a found minimum's offset from the nearest offset tied
+    with the true minimum (clearance within ``tie_m``) in the cross-sections
+    within 1 m of the found chainage; inf where none is tied there."""
+    tu = tr.tied_offsets(sid, lane, fl["chainage_m"], ref, tol_m=tie_m)
+    return float(np.min(np.abs(tu - fl["offset_from_left_border_m"]))) if tu.size else np.inf
+
+
 def compare(session_dir, results, analysis=None, tie_m=0.005):
     """Rows of the error table: one per true structure x lane.
 
@@ -326,6 +334,7 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
                            ch_err=c - sc["chainage_m"],
                            ch_lo=lo, ch_hi=hi, ch_tied_err=d_tied(tie_m), ch_tied2_err=d_tied(0.002),
                            off_err=fl["offset_from_left_border_m"] - sc["offset_m"],
+                           off_tied_err=_d_offset(tr, ts["id"], tl["lane"], fl, sc["clearance_m"], tie_m),
                            sensor=fl["sensor"], true_sensor=sc.get("sensor"))
                 row["z"] = row["err"] / max(fl["uncertainty_m"], 1e-6)
             rows.append(row)
@@ -379,7 +388,7 @@ def scene_of(session_dir) -> str:
 
 
 SUMMARY_COLS = ("scene", "sess", "struct", "invent", "kind_ok", "lanes", "le15mm", "max_err", "rms",
-                "bias", "max_z", "in_3sig", "ch_1m", "ch2_1m", "ch_pt_1m", "max_doff", "bnd_0.2",
+                "bias", "max_z", "in_3sig", "ch_1m", "ch2_1m", "ch_pt_1m", "off_0.2", "max_doff", "bnd_0.2",
                 "max_dbnd", "n_lanes_ok", "extra_ln")
 
 
@@ -399,9 +408,11 @@ def summarize(evals) -> str:
     lies within 1 m of a place tied with the true minimum (a flat underside
     has no single place of its minimum; see :func:`compare`): within 5 mm
     (``ch_1m``), within 2 mm (``ch2_1m``) and, for reference, within 1 m of
-    the single lowest scanned point (``ch_pt_1m``); max |error|
-    of the minimum's offset from the left border (m; ambiguous where the
-    underside is level across the lane); fraction of cross-sections whose
+    the single lowest scanned point (``ch_pt_1m``); fraction whose offset
+    from the left border lies within 0.2 m of an offset tied with the true
+    minimum near the found chainage (``off_0.2``) and the max |error| of
+    that offset against the single lowest scanned point (m; ambiguous
+    where the underside is level across the lane); fraction of cross-sections whose
     lane boundaries are all within 0.2 m, their max error (m); fraction of
     cross-sections with the right number of lanes (an invented lane fails);
     lanes reported under structures that the truth does not have.
@@ -432,6 +443,7 @@ def summarize(evals) -> str:
         ch2 = np.array([r["ch_tied2_err"] <= 1.0 for r in meas])
         chp = np.array([abs(r["ch_err"]) <= 1.0 for r in meas])
         doff = np.array([abs(r["off_err"]) for r in meas])
+        offt = np.array([r.get("off_tied_err", np.inf) <= 0.2 for r in meas])
         bnd = [x["within_0_2"] for x in les if "within_0_2" in x]
         mb = [x["max_err"] for x in les if x.get("max_err") is not None]
         nl = [x["right_count"] for x in les if "right_count" in x]
@@ -446,7 +458,7 @@ def summarize(evals) -> str:
                 f"{1000 * e.mean():+.1f}" if e.size else "-",
                 f"{np.abs(z).max():.2f}" if z.size else "-",
                 f(z, lambda a: np.mean(np.abs(a) <= 3)), f(ch, np.mean), f(ch2, np.mean), f(chp, np.mean),
-                f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min), str(extra)]
+                f(offt, np.mean), f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min), str(extra)]
         return vals
 
     table = [list(SUMMARY_COLS)] + [line(k, d) for k, d in by.items()]
@@ -459,7 +471,10 @@ def summarize(evals) -> str:
         "  minimum (a cross-section whose true clearance over the lane is within 5 mm of it, or a",
         "  scanned point within 2 mm); ch2_1m the same with 2 mm; ch_pt_1m: within 1 m of the single",
         "  lowest scanned point",
-        "max_doff: m, max |offset error| of the minimum (ambiguous where the underside is level across)",
+        "off_0.2: fraction of lane minima whose offset lies within 0.2 m of an offset tied with the true",
+        "  minimum (true clearance within 5 mm of it) in the cross-sections within 1 m of the found one;",
+        "  max_doff: m, max |offset error| against the single lowest scanned point (ambiguous where the",
+        "  underside is level across)",
         "bnd_0.2: min over sessions of the fraction of cross-sections with every lane boundary within",
         "  0.2 m; max_dbnd: m, their max error; n_lanes_ok: min fraction of cross-sections with the",
         "  true number of lanes; extra_ln: lanes reported under a structure that the truth lacks",

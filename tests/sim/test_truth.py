@@ -39,3 +39,22 @@ def test_lane_profile_and_tied_chainages(sample_session):
                 td = tr.tied_chainages(st["id"], ln["lane"])
                 assert np.min(np.abs(td - sc["chainage_m"])) < 0.3 or \
                     tr.clearance(np.array([sc["x"]]), np.array([sc["y"]]))[0] > sc["clearance_m"] + 0.004
+
+
+def test_tied_offsets(sample_session):
+    tr = load_truth(sample_session)
+    b = tr.lane_bounds
+    for st in tr.structures:
+        for ln in st["lanes"]:
+            d = ln["dense"]
+            if d is None:
+                continue
+            lo, hi = b[ln["lane"] - 1], b[ln["lane"]]
+            tu = tr.tied_offsets(st["id"], ln["lane"], d["chainage_m"], d["clearance_m"], tol_m=0.002)
+            # the dense minimum's own offset is tied with it, inside the lane
+            assert tu.size and np.all((tu >= lo - 1e-9) & (tu <= hi + 1e-9))
+            assert np.min(np.abs(tu - d["offset_m"])) < 0.011
+            # nothing is tied below the minimum, nor far from the structure
+            assert tr.tied_offsets(st["id"], ln["lane"], d["chainage_m"], d["clearance_m"] - 0.01,
+                                   tol_m=0.002).size == 0
+            assert tr.tied_offsets(st["id"], ln["lane"], st["end_chainage_m"] + 50.0, d["clearance_m"]).size == 0
