@@ -19,6 +19,8 @@ finds the structures and measures every lane:
    two neighbours within a beam spacing (at least ``support_m``; far from
    the scanner ``support_beams`` spacings at its range), and none there at
    its own height (two level beams: a thin sign's edge cut over a few cm),
+   nor a scan neighbour removed as a mixed pixel or dazzled return (then it
+   stands in front of a depth edge: the one clean beam on a sign's edge),
    is an isolated echo and must be confirmed by its neighbourhood;
 3. the road under it is a local fit of the road points (and of the wheel
    contact points from the trajectory in the profile scanner's blind
@@ -92,6 +94,7 @@ DEFAULTS = dict(
     support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours
     support_beams=1.6,       # ... or this many beam spacings at its range (plus 2 sigma), if more
     level_k=2.0,             # ... or 1 neighbour there at its height within this many sigma (0: off)
+    edge_support=True,       # ... or a scan neighbour removed as mixed or dazzled (a depth edge's front)
     sparse_pts=6,            # fewer points than this in a fit: add their spread to its sigma
     sparse_k_up=1.0,         # window above a thin object's lowest point (sigma): its bottom, not its side
     same_scan_m=0.02,        # points this close along are of the same scan (a side above a point)
@@ -451,7 +454,22 @@ class _Store:
 # the rest in float32 (0.5 um at 10 m) to halve what a long survey holds;
 # one contiguous array per field (fields are read whole, never per point)
 _OV_FIELDS = (("sensor", np.int8), ("sh", np.float64), ("ds", np.float32), ("v", np.float32),
-              ("h", np.float32), ("hq", np.float32))
+              ("h", np.float32), ("hq", np.float32), ("edge", np.bool_))
+
+
+def _edge_adjacent(c: SensorCloud) -> np.ndarray:
+    """(S, B) bool: the beam's neighbour in its scan was removed as a mixed
+    pixel or a dazzled return.  A mixture forms at a depth edge, in front of
+    which a real object stands: a lone return beside such beams is that
+    object's (the only clean beam on a thin sign's edge), not a stray echo."""
+    removed = np.asarray(c.mixed, bool).copy()
+    noise = c.extra.get("noise")
+    if noise is not None:
+        removed |= np.asarray(noise, bool)
+    e = np.zeros_like(removed)
+    e[:, 1:] |= removed[:, :-1]
+    e[:, :-1] |= removed[:, 1:]
+    return e
 
 
 class _PointStore:
@@ -878,7 +896,8 @@ class Analyser:
                     sh_rec = csh[rec]
                     s_rec = fr.project(c.xyz, p_scan_s[ri[rec]], sel=fl[rec])
                     self.ovs.add(sensor=np.full(n_rec, k, np.int8), sh=sh_rec, ds=s_rec - sh_rec,
-                                 v=cv[rec], h=ch[rec], hq=hov[rec])
+                                 v=cv[rec], h=ch[rec], hq=hov[rec],
+                                 edge=_edge_adjacent(c).reshape(-1)[fl[rec]])
                     over_sh.append(sh_rec)
                     # keep whole profile scans that see a structure (cross-section plots)
                     n_over = np.bincount(ri[rec], minlength=S)
@@ -900,9 +919,10 @@ class Analyser:
                     b["flat"], b["core"], b["sh"], b["ds"], b["v"], b["h"], b["hq"])
                 _set_flat(c.cls, b["flat"][:n_all], CLS_OVERHEAD)
                 if n_rec:
+                    flat = b["flat"][:n_all][b["core"][:n_all]]     # the core ones, in order
                     self.ovs.add(sensor=np.full(n_rec, k, np.int8), sh=b["sh"][:n_rec],
                                  ds=b["ds"][:n_rec], v=b["v"][:n_rec], h=b["h"][:n_rec],
-                                 hq=b["hq"][:n_rec])
+                                 hq=b["hq"][:n_rec], edge=_edge_adjacent(c).reshape(-1)[flat])
                     over_sh.append(b["sh"][:n_rec].copy())
         front = float(np.nanmax(o_sh)) if np.isfinite(o_sh).any() else -np.inf
         self.rdb.add(*road_pts, np.concatenate(over_sh) if over_sh else np.zeros(0), front)
@@ -1027,7 +1047,7 @@ class Analyser:
         0.5 um at 10 m; every fit converts what it gathers)."""
         a = self.ovs.select(st["start_chainage_m"], st["end_chainage_m"])
         ov = {"sh": np.asarray(a["sh"], float), "v": a["v"], "h": a["h"], "hq": a["hq"],
-              "sensor": a["sensor"], "lane": a["lane"]}
+              "sensor": a["sensor"], "lane": a["lane"], "edge": a["edge"]}
         ov["ds"] = a["ds"]      # contract chainage s = sh + ds (_s_of: not held for every point)
         # the left border is looked up only where needed (_left_v)
         return ov
@@ -1236,6 +1256,10 @@ class Analyser:
         near = d2 <= r_sup[qi] ** 2
         level = np.bincount(qi[near & (np.abs(dh) <= o["level_k"] * sig)], minlength=n_q) - 1
         supported = (sup >= 2) | (level >= 1)
+        if o["edge_support"] and "edge" in ov:
+            # a lone return beside beams removed as mixed or dazzled stands
+            # in front of their depth edge: a real object (_edge_adjacent)
+            supported |= np.asarray(ov["edge"])[q_idx]
         start = np.where(supported, ov["h"][q_idx] + sig, np.nan)
         a, se, nn, rms = _road.local_fit(ov["sh"][q_idx], ov["v"][q_idx], P_s, P_v, P_h, rs, rv, sig,
                                           tree=tree, min_n=1, start=start)

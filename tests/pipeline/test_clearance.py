@@ -209,32 +209,36 @@ def test_far_pole_lowest_beam_is_its_bottom_not_an_isolated_echo(gap_m):
     assert not np.isfinite(a[1]) or a[1] > 4.5                    # the lone echo is not a surface
 
 
-def _echoes_under_a_deck(low):
+def _echoes_under_a_deck(low, edge=False):
     """Overhead points of three profile scans 0.28 m apart under a level
     underside 5.80 m above the path (5 m across from the scanner), with the
-    points ``low`` [(v, h), ...] of the middle scan below it."""
+    points ``low`` [(v, h), ...] of the middle scan below it (``edge``: their
+    scan neighbours were removed as mixed pixels)."""
     pts = [(10.0, v, h) for v, h in low]
     for s in (9.72, 10.0, 10.28):
         for v in np.linspace(-3.0, -6.0, 70):
             if not (s == 10.0 and any(abs(v - lv) < 0.05 for lv, _ in low)):
                 pts.append((s + 0.001 * np.sin(v), v, 5.80))
     p = np.array(pts)
-    return dict(sh=p[:, 0], v=p[:, 1].astype(np.float32), h=p[:, 2].astype(np.float32))
+    return dict(sh=p[:, 0], v=p[:, 1].astype(np.float32), h=p[:, 2].astype(np.float32),
+                edge=np.arange(p.shape[0]) < (len(low) if edge else 0))
 
 
-@pytest.mark.parametrize("low, is_surface", [
-    ([(-4.66, 5.393), (-4.60, 5.403)], True),    # a sign's bottom edge cut over 6 cm: two level beams
-    ([(-4.66, 5.393)], False),                    # one stray echo
-    ([(-4.66, 5.393), (-4.60, 5.493)], False),    # two beams 10 cm apart in height: not a surface
+@pytest.mark.parametrize("low, edge, is_surface", [
+    ([(-4.66, 5.393), (-4.60, 5.403)], False, True),   # a sign's bottom edge cut over 6 cm: two level beams
+    ([(-4.66, 5.393)], False, False),                   # one stray echo
+    ([(-4.66, 5.393), (-4.60, 5.493)], False, False),   # two beams 10 cm apart in height: not a surface
+    ([(-4.66, 5.393)], True, True),                     # one beam between mixed pixels: an edge's front
 ])
-def test_two_level_beams_are_a_surface_one_echo_is_not(low, is_surface):
+def test_two_level_beams_are_a_surface_one_echo_is_not(low, edge, is_surface):
     # the scan plane cuts a thin sign panel hanging 40 cm below a gantry
-    # over its last few cm: two beams of its bottom edge at one height
+    # over its last few cm: two beams of its bottom edge at one height, or
+    # one clean beam whose neighbours were mixed pixels (removed)
     clouds, traj, _ = synthetic_survey(Scene(length_m=40))
     an = Analyser(fake_session(), traj)
     an.sensors, an.roles, an._trees = ["lms111"], {"lms111": "profile"}, {}
     an.steps["lms111"] = np.radians(0.5)
-    ov = _echoes_under_a_deck(low)
+    ov = _echoes_under_a_deck(low, edge)
     n = ov["sh"].size
     a = an._fit_sensor(0, np.arange(n), np.arange(len(low)), ov)[0]
     if is_surface:

@@ -57,7 +57,7 @@ def _records(store, rng, n_rec=12):
         sh = np.sort(rng.uniform(0, 50, n)) + 50.0 * r
         store.add(sensor=rng.integers(0, 2, n).astype(np.int8), sh=sh,
                   ds=rng.normal(0, 0.05, n).astype(np.float32), v=rng.normal(0, 3, n),
-                  h=rng.normal(5, 0.5, n), hq=rng.normal(5, 0.5, n))
+                  h=rng.normal(5, 0.5, n), hq=rng.normal(5, 0.5, n), edge=rng.random(n) < 0.1)
 
 
 def test_point_store_on_disk_equals_in_memory():
@@ -70,7 +70,7 @@ def test_point_store_on_disk_equals_in_memory():
             st.attach("lane", np.int8, lambda rec: (rec["v"] > 0).astype(np.int8) + 1)
         for s0, s1 in ((-5.0, 1e4), (120.0, 260.5), (333.3, 333.4), (1e5, 2e5)):
             a, b = mem.select(s0, s1), disk.select(s0, s1)
-            assert set(a) == set(b) == {"sensor", "sh", "ds", "v", "h", "hq", "lane"}
+            assert set(a) == set(b) == {"sensor", "sh", "ds", "v", "h", "hq", "edge", "lane"}
             for k in a:
                 assert np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype
             s = a["sh"] + a["ds"]
@@ -92,3 +92,17 @@ def test_near_through_the_along_index():
         ref = C._near(pk, ov, i, 0.85, 0.15)
         got = C._near(pk, ov, i, 0.85, 0.15, along)
         assert np.array_equal(ref, got)
+
+
+def test_edge_adjacent_marks_the_scan_neighbours_of_removed_beams():
+    from types import SimpleNamespace
+
+    mixed = np.zeros((2, 8), bool)
+    noise = np.zeros((2, 8), bool)
+    mixed[0, 3] = True                 # a mixed pixel: beams 2 and 4 of scan 0
+    noise[1, 0] = True                 # a dazzled return at the scan's start: beam 1 of scan 1
+    c = SimpleNamespace(mixed=mixed, extra={"noise": noise})
+    e = C._edge_adjacent(c)
+    assert np.array_equal(np.argwhere(e), [[0, 2], [0, 4], [1, 1]])
+    c = SimpleNamespace(mixed=mixed, extra={})
+    assert np.array_equal(np.argwhere(C._edge_adjacent(c)), [[0, 2], [0, 4]])
