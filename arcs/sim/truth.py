@@ -300,6 +300,19 @@ class Truth:
                 return s
         raise KeyError(sid)
 
+    def _overhead_of(self, sid: int):
+        """(index, world structure, its overhead slabs, their extent xa, xb
+        along the road) of structure ``sid``; None without overhead slabs."""
+        w = self.world
+        j = next((k for k, st in enumerate(w.structures) if st.id == sid), None)
+        if j is None:
+            raise KeyError(sid)
+        st = w.structures[j]
+        ov = [sl for sl in st.slabs if sl.overhead]
+        if not ov:
+            return None
+        return j, st, ov, min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+
     def lane_profile(self, sid: int, lane: int, ds: float = 0.05,
                      du: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
         """True clearance profile of one lane along structure ``sid``.
@@ -316,14 +329,10 @@ class Truth:
             structure is above the lane
         """
         w = self.world
-        j = next((k for k, st in enumerate(w.structures) if st.id == sid), None)
-        if j is None:
-            raise KeyError(sid)
-        st = w.structures[j]
-        ov = [sl for sl in st.slabs if sl.overhead]
-        if not ov:
+        found = self._overhead_of(sid)
+        if found is None:
             return np.zeros(0), np.zeros(0)
-        xa, xb = min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+        j, st, ov, xa, xb = found
         xe = np.array([v for sl in ov for v in (sl.xa, sl.xb)])
         xi = np.concatenate([np.arange(xa, xb, ds), [xb], xe + 1e-7, xe - 1e-7])
         xi = np.unique(xi[(xi >= xa) & (xi <= xb)])
@@ -364,14 +373,10 @@ class Truth:
         place.  Empty where none is.
         """
         w = self.world
-        j = next((k for k, st in enumerate(w.structures) if st.id == sid), None)
-        if j is None:
-            raise KeyError(sid)
-        st = w.structures[j]
-        ov = [sl for sl in st.slabs if sl.overhead]
-        if not ov:
+        found = self._overhead_of(sid)
+        if found is None:
             return np.zeros(0)
-        xa, xb = min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+        j, st, _ov, xa, xb = found
         b = self.lane_bounds
         u0, u1 = b[lane - 1], b[lane]
         # the road's s of the cross-sections near the chainage (the lane's
