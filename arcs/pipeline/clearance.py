@@ -785,7 +785,7 @@ class Analyser:
         fr = self.frame
         if self.unseen_sides is None:
             self.unseen_sides = unseen_road_sides(self._rotation(P.sensor), P.angle_rad,
-                                                  self._lever_h(P.sensor))
+                                                  self._lever(P.sensor)[2])
             if self.unseen_sides:
                 log.warning("%s: mounted so that it never sees the road on the %s of the vehicle; "
                             "lanes beyond the one driven there are not surveyed", P.sensor,
@@ -1240,7 +1240,8 @@ class Analyser:
         n_q = counts.size
         qi = np.repeat(np.arange(n_q), counts)
         d2 = (P_s[nb] - q_s[qi]) ** 2 + (P_v[nb] - q_v[qi]) ** 2 + (P_h[nb] - q_h[qi]) ** 2
-        sup = np.bincount(qi[d2 <= r_sup[qi] ** 2], minlength=n_q) - 1
+        near = d2 <= r_sup[qi] ** 2
+        sup = np.bincount(qi[near], minlength=n_q) - 1
         # a side climbing from the point: beams of the same scan straight
         # above it (within support_m across), higher than the noise spread
         # (two of them: one is a noise pair now and then)
@@ -1253,7 +1254,6 @@ class Analyser:
         # cuts over a few cm only (the panel is thin along the road).  Two
         # stray echoes (rain, dust) do not line up like that; the beams of
         # a mixed edge lie along the rays, at different heights.
-        near = d2 <= r_sup[qi] ** 2
         level = np.bincount(qi[near & (np.abs(dh) <= o["level_k"] * sig)], minlength=n_q) - 1
         supported = (sup >= 2) | (level >= 1)
         if o["edge_support"] and "edge" in ov:
@@ -1522,11 +1522,13 @@ class Analyser:
         except Exception:     # sessions built in tests without the sensor
             return None
 
-    def _lever_h(self, sid) -> float:
+    def _lever(self, sid) -> tuple[float, float, float]:
+        """Lever arm of a scanner from the session (m, vehicle frame); where
+        the session does not know it (tests), a roof scanner's."""
         try:
-            return float(self.session.sensor(sid).lever_arm_m[2])
-        except Exception:
-            return 2.3
+            return tuple(float(x) for x in self.session.sensor(sid).lever_arm_m)
+        except Exception:     # sessions built in tests without the sensor
+            return 0.0, 0.0, 2.3
 
     def _sensor_v(self, k):
         """Lateral lever of sensor k (m, vehicle y, left +)."""
@@ -1535,11 +1537,8 @@ class Analyser:
     def _sensor_vh(self, k):
         """Lateral and vertical lever of sensor k (m): where its beams start
         in the (v, h) plane of the path, within the vehicle's roll."""
-        try:
-            lever = self.session.sensor(self.sensors[k]).lever_arm_m
-            return float(lever[1]), float(lever[2])
-        except Exception:     # sessions built in tests without the sensor
-            return 0.0, 2.3
+        lever = self._lever(self.sensors[k])
+        return lever[1], lever[2]
 
     def _unc(self, role, se_fit, se_road, gap, lever_v):
         o = self.o
