@@ -242,8 +242,9 @@ def _sim(quick: bool) -> None:
         scene.write_text(MIXED_SCENE)
         scenes = [] if quick else sorted(SCENES.glob("*.toml"))
         if not os.environ.get("ARCS_BENCH_LONG"):
-            # the 10-minute drive takes ~10 min to simulate and score
-            scenes = [sc for sc in scenes if sc.stem != "long"]
+            # the long drives (10 minutes, 1 hour) take 10 to 40 minutes to
+            # simulate and score
+            scenes = [sc for sc in scenes if not sc.stem.startswith("long")]
         scenes = [scene] + scenes
         for i, sc in enumerate(scenes):
             out = Path(tmp) / sc.stem
