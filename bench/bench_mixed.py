@@ -8,7 +8,7 @@ per second, side by side.
 
 Data: simulated sessions (``arcs simulate``; truth from arcs.sim.truth):
 an embedded edge-rich scene (quick) plus data/scenes/*.toml (full;
-``long.toml`` only with ``ARCS_BENCH_LONG=1``), and the synthetic edge scans
+``long*.toml`` only with ``ARCS_BENCH_LONG=1``), and the synthetic edge scans
 of arcs.pipeline.baselines.
 Throughput: the compiled filter on a 701-beam detail stream, one thread.
 """
