@@ -328,6 +328,14 @@ def _bin_min(sh, ds, h, ins, lane, ln, s0, width):
     return low
 
 
+def _beam_angles(angle_rad) -> np.ndarray:
+    """A scanner's beam angles (rad): the first scan's where they come per
+    scan, without the missing ones."""
+    phi = np.asarray(angle_rad, float)
+    phi = phi[0] if phi.ndim == 2 else phi
+    return phi[np.isfinite(phi)]
+
+
 def unseen_road_sides(rot, angle_rad, height_m: float, near_m: tuple = (1.0, 8.0),
                       min_beams: int = 3) -> tuple[str, ...]:
     """The sides of the road a profile scanner cannot see from its mounting.
@@ -341,9 +349,7 @@ def unseen_road_sides(rot, angle_rad, height_m: float, near_m: tuple = (1.0, 8.0
     """
     if rot is None:
         return ()
-    phi = np.asarray(angle_rad, float)
-    phi = phi[0] if phi.ndim == 2 else phi
-    phi = phi[np.isfinite(phi)]
+    phi = _beam_angles(angle_rad)
     d = np.asarray(rot, float) @ np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)])
     dy, dz = d[1], d[2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -869,9 +875,7 @@ class Analyser:
             role = c.role
             k = self._sensor_index(sid, role)
             if sid not in self.steps:
-                phi = np.asarray(c.angle_rad, float)
-                phi = phi[0] if phi.ndim == 2 else phi
-                d = np.abs(np.diff(phi[np.isfinite(phi)]))
+                d = np.abs(np.diff(_beam_angles(c.angle_rad)))
                 self.steps[sid] = float(np.median(d)) if d.size else 0.0
             if sec_t.size == 0:
                 continue
@@ -1506,7 +1510,7 @@ class Analyser:
         o = self.o
         name = self.sensors[k]
         step = self.steps.get(name, 0.0)
-        o_v, o_h = self._sensor_vh(k)
+        _, o_v, o_h = self._lever(name)
         rng = np.hypot(np.asarray(q_v, float) - o_v, np.asarray(q_h, float) - o_h)
         role = self.roles[name]
         sig = _opt(o, "sigma", role)
@@ -1532,13 +1536,7 @@ class Analyser:
 
     def _sensor_v(self, k):
         """Lateral lever of sensor k (m, vehicle y, left +)."""
-        return self._sensor_vh(k)[0]
-
-    def _sensor_vh(self, k):
-        """Lateral and vertical lever of sensor k (m): where its beams start
-        in the (v, h) plane of the path, within the vehicle's roll."""
-        lever = self._lever(self.sensors[k])
-        return lever[1], lever[2]
+        return self._lever(self.sensors[k])[1]
 
     def _unc(self, role, se_fit, se_road, gap, lever_v):
         o = self.o
