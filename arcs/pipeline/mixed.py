@@ -54,7 +54,15 @@ Implementation choices beyond the paper (each a :class:`MixedConfig` field):
 - A candidate nearer than both references by more than
   ``front_margin_sigma`` sigma is kept: a mixture lies between its
   surfaces, so such a return is a small real object in front (a lamp, a
-  barrier pole), whose removal would overstate the clearance.
+  barrier pole), whose removal would overstate the clearance.  So is a
+  candidate within that margin of the nearest return around it (both
+  references and both neighbour beams): a front-surface point, e.g. a
+  pole's bright bottom face beside its grazed, darker side (a mixture
+  there has w ~ 0, its range error is inside the noise).  Neither holds
+  beside a neighbour beam nearer by the margin and darker by the
+  threshold: that beam is the front the candidate may be mixing with (a
+  pole hit by one beam has a mixed return on either side, each nearer
+  than both references; a mixture is brighter than its front too).
 - Three consecutive short beams of nearly equal range and reflectivity
   (``plateau_rel``) are a small real surface, never mixed pixels.
 - A candidate with a reference on one side only (scan border, no-echo gap)
@@ -200,7 +208,10 @@ class MixedConfig:
     #: a candidate nearer than both references by more than this many
     #: ``sigma_m`` is not a mixture of them (a mixed range lies between the
     #: front and the background, Ye Sec. II) but a small real object in
-    #: front, e.g. a lamp or a barrier pole: kept.  Negative disables.
+    #: front, e.g. a lamp or a barrier pole: kept; so is one within this
+    #: margin of the nearest return around it (a front surface point).
+    #: Neither protects a candidate beside a neighbour beam nearer by this
+    #: margin and darker by the threshold (its front).  Negative disables.
     front_margin_sigma: float = 3.0
     #: a candidate with a reference on one side only (the other is the scan
     #: border or a no-echo gap) must be this times dmin_m off it and exceed
@@ -457,6 +468,58 @@ def _line_range(r, seg, s, b0, direction, n_fit, n_min, b, step, fallback):
 
 
 @njit(cache=True, nogil=True)
+def _front_beam(r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_min, step, k_fp,
+                margin, dmin, thr):
+    """Is there a beam within ``k_fp`` beams of candidate ``b`` that is a
+    front it may be mixing with?  Nearer than the candidate by ``margin``,
+    in front of the reference surface at its own beam by ``dmin`` (the
+    line of the nearest segment on each side, the nearer of the two; not a
+    grazing surface's next beam) and darker than the candidate by ``thr``
+    (a mixture is brighter than its front, Ye Sec. II)."""
+    n_beams = r.shape[1]
+    rb0 = r[s, b]
+    for j in range(b - k_fp, b + k_fp + 1):
+        if j == b or j < 0 or j >= n_beams or seg[s, j] < 0:
+            continue
+        rj = r[s, j]
+        if not rj < rb0 - margin:
+            continue
+        if has_rem and not rem[s, j] < rem[s, b] - thr:
+            continue
+        ref = np.inf
+        if seg_l:
+            ref = _line_range(r, seg, s, lb, -1, n_fit, n_min, j, step, r[s, lb])
+        if seg_r:
+            t = _line_range(r, seg, s, rb, 1, n_fit, n_min, j, step, r[s, rb])
+            if t < ref:
+                ref = t
+        if rj < ref - dmin:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _front_surface(r, rem, has_rem, seg, s, b, k_fp, margin, pair_rel):
+    """Is candidate ``b`` a point of the front surface?  Nearer than every
+    valid beam within ``k_fp`` beams (no front to mix with), or, with a
+    reflectivity channel, an immediate neighbour within ``margin`` in range
+    and ``pair_rel`` of their mean in reflectivity (one small surface seen
+    by two beams; range alone cannot tell it from a mixture at w ~ 0 or 1)."""
+    n_beams = r.shape[1]
+    rb0 = r[s, b]
+    lowest = True
+    for j in range(b - k_fp, b + k_fp + 1):
+        if j == b or j < 0 or j >= n_beams or seg[s, j] < 0:
+            continue
+        if r[s, j] <= rb0:
+            lowest = False
+        if (has_rem and pair_rel > 0.0 and abs(j - b) == 1 and abs(r[s, j] - rb0) < margin
+                and abs(rem[s, j] - rem[s, b]) <= pair_rel * 0.5 * (rem[s, j] + rem[s, b])):
+            return True
+    return lowest
+
+
+@njit(cache=True, nogil=True)
 def _chord_range(r, s, j0, j1, b, step):
     """Range at beam ``b`` of the line through the points of beams j0, j1
     (scan plane, beam j at angle ``j * step``); -1 without a forward crossing."""
@@ -636,12 +699,23 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
             c = lo <= dr <= dmax
         if not c:
             continue
+        # a front this return may be mixing with: a nearer, darker beam
+        # within its footprint, in front of the reference surface (a pole
+        # hit by one beam in front of a ceiling)
+        k_fp = 1
+        if fp_factor > 0.0:
+            k_fp = max(1, int(math.ceil((fp_exit + fp_div * rb0) / (rb0 * st))))
+        front_nb = front_margin >= 0.0 and _front_beam(
+            r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_fit_min, st, k_fp,
+            front_margin, dmin, thr)
         # a mixture needs a depth edge: with segments on both sides within
         # dmin of each other (Ye Sec. II: front and background more than
         # 6 cm apart) only a return behind both (seen through a gap) can be
-        # one; e.g. a bright lane line on a grazing road is not
+        # one; e.g. a bright lane line on a grazing road is not.  A front
+        # beam between them is such an edge (the ceiling on both sides of a
+        # pole is one surface)
         if (seg_l and seg_r and abs(ref_l - ref_r) < dmin
-                and rb0 < max(ref_l, ref_r) + dmin):
+                and rb0 < max(ref_l, ref_r) + dmin and not front_nb):
             continue
         # a mixture lies off both its surfaces: a candidate on the line
         # through its reference beams, the two sides being one surface
@@ -651,15 +725,24 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
                                                              surf_k * sigma):
             continue
         # a mixture lies between its surfaces (r_f + w (r_b - r_f), Ye Sec.
-        # II): a return nearer than every reference is a real object in
-        # front (a lamp, a pole), never removed
-        if front_margin >= 0.0:
+        # II), its front within its footprint: a return nearer than every
+        # reference is a real object in front (a lamp, a pole), one nearer
+        # than every beam within its footprint has no front to mix with,
+        # and one beside a beam at its range and reflectivity (within the
+        # margin and plateau_rel) is a small surface seen by two beams (a
+        # mixture's range and intensity change with w from beam to beam);
+        # e.g. a pole's bright bottom face beside its grazed, darker side.
+        # None holds beside a front beam: the returns on either side of a
+        # pole hit by one beam are nearer than both references too
+        if front_margin >= 0.0 and not front_nb:
             near = np.inf
             if has_l:
                 near = ref_l
             if has_r and ref_r < near:
                 near = ref_r
             if rb0 < near - front_margin:
+                continue
+            if _front_surface(r, rem, has_rem, seg, s, b, k_fp, front_margin, plateau_rel):
                 continue
         cand[s, b] = True
         if has_rem:

@@ -212,6 +212,56 @@ def test_return_in_front_of_both_neighbours_is_kept(offset):
     assert c2[0, 90] and m2[0, 90]
 
 
+def _ceiling_scan(d=4.0, rem_bg=50.0):
+    """A ceiling seen from below: a straight surface at normal distance d,
+    LMS111 noise level and 8-bit RSSI (threshold 9.3 counts)."""
+    r, _ = wall(d=d)
+    cfg = MixedConfig(sigma_m=0.012, q_m=0.003, reflectivity_threshold=default_threshold(8))
+    return r.copy(), np.full(r.shape, rem_bg), cfg
+
+
+def test_returns_beside_a_one_beam_pole_are_mixed():
+    # a hanging pole hit by one beam (90) in front of a ceiling: the returns
+    # beside it mix pole and ceiling (r_f + w (r_b - r_f), brighter than
+    # both).  Each is nearer than the ceiling on both sides, as a small
+    # object in front would be, but the pole beam beside it is its front.
+    r, rem, cfg = _ceiling_scan()
+    r_b = r[88:93].copy()
+    r_f = r[90] - 0.40
+    r[90], rem[90] = r_f, 27.0
+    for j, w, e in ((88, 0.83, 211.0), (89, 0.22, 218.0), (91, 0.09, 77.0)):
+        r[j], rem[j] = r_f + w * (r_b[j - 88] - r_f), e
+    mixed = detect_mixed(r[None], rem[None], STEP, cfg)[0]
+    assert mixed[88] and mixed[89] and mixed[91]
+    assert not mixed[90]                  # the pole itself stays
+    assert not np.delete(mixed, [88, 89, 91]).any()
+    # a bright pole (as bright as the returns beside it) is not their
+    # front: a small object seen by three beams, kept
+    rem[88:92] = 215.0
+    assert not detect_mixed(r[None], rem[None], STEP, cfg)[0, 88:92].any()
+
+
+def test_front_surface_points_of_a_pole_are_kept():
+    # a pole's bottom face (bright, seen square on) beside its side (dark,
+    # grazed), in front of a ceiling at ~3.2 m; beams 88-89 mix the
+    # bottom's edge with the ceiling
+    r, rem, cfg = _ceiling_scan(d=3.2, rem_bg=57.0)
+    r[88], rem[88] = 3.098, 250.0
+    r[89], rem[89] = 2.926, 219.0
+    r[90], rem[90] = 2.869, 164.0          # bottom face: nearer than every beam around
+    r[91:95], rem[91:95] = [2.904, 2.925, 2.966, 3.003], 27.0    # the side
+    mixed = detect_mixed(r[None], rem[None], STEP, cfg)[0]
+    assert mixed[89] and not mixed[90]
+    # two bottom-face beams at one range and brightness: one small surface
+    r[89], rem[89] = 2.874, 165.0
+    mixed = detect_mixed(r[None], rem[None], STEP, cfg)[0]
+    assert not mixed[89] and not mixed[90]
+    # the same beam 4 cm behind its bright neighbour and brighter still is
+    # the mixture at the bottom's edge
+    r[89], rem[89] = 2.915, 215.0
+    assert detect_mixed(r[None], rem[None], STEP, cfg)[0, 89]
+
+
 def test_reflectivity_gating():
     (mixed, cand), cfg, r, rem = _one_step(0.3, 150.0)
     assert cand[0, 90] and mixed[0, 90]
