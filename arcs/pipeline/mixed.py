@@ -425,6 +425,15 @@ def _line_range(r, seg, s, b0, direction, n_fit, n_min, b, step, fallback):
     Returns ``fallback`` (the end beam's range) when the segment is too
     short or the line does not cross beam ``b`` in front of the scanner.
     """
+    k, cx, cy, dx, dy = _line_params(r, seg, s, b0, direction, n_fit, step)
+    return _line_at(k, cx, cy, dx, dy, b0, n_min, b, step, fallback)
+
+
+@njit(cache=True, nogil=True)
+def _line_params(r, seg, s, b0, direction, n_fit, step):
+    """(k, cx, cy, dx, dy): beams used, centroid and direction of the total
+    least squares line through up to ``n_fit`` beams of b0's segment from
+    b0 inwards (k < 3: no line)."""
     p = seg[s, b0]
     n_beams = r.shape[1]
     sx = 0.0
@@ -436,9 +445,8 @@ def _line_range(r, seg, s, b0, direction, n_fit, n_min, b, step, fallback):
         sy += r[s, j] * math.sin(j * step)
         k += 1
         j += direction
-    # a short segment may extrapolate no farther than its own length
-    if k < 3 or (k < n_min and abs(b - b0) > k):
-        return fallback
+    if k < 3:
+        return k, 0.0, 0.0, 0.0, 0.0
     cx = sx / k
     cy = sy / k
     sxx = 0.0
@@ -454,8 +462,16 @@ def _line_range(r, seg, s, b0, direction, n_fit, n_min, b, step, fallback):
         j += direction
     # principal direction of the 2x2 scatter matrix
     theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
-    dx = math.cos(theta)
-    dy = math.sin(theta)
+    return k, cx, cy, math.cos(theta), math.sin(theta)
+
+
+@njit(cache=True, nogil=True)
+def _line_at(k, cx, cy, dx, dy, b0, n_min, b, step, fallback):
+    """Range at beam ``b`` of a line from :func:`_line_params`; ``fallback``
+    when the segment is too short (a short segment may extrapolate no
+    farther than its own length) or the line misses beam ``b`` ahead."""
+    if k < 3 or (k < n_min and abs(b - b0) > k):
+        return fallback
     ux = math.cos(b * step)
     uy = math.sin(b * step)
     den = ux * dy - uy * dx
@@ -478,6 +494,9 @@ def _front_beam(r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_min, 
     (a mixture is brighter than its front, Ye Sec. II)."""
     n_beams = r.shape[1]
     rb0 = r[s, b]
+    fitted = False
+    kl, lcx, lcy, ldx, ldy = 0, 0.0, 0.0, 0.0, 0.0
+    kr, rcx, rcy, rdx, rdy = 0, 0.0, 0.0, 0.0, 0.0
     for j in range(b - k_fp, b + k_fp + 1):
         if j == b or j < 0 or j >= n_beams or seg[s, j] < 0:
             continue
@@ -486,11 +505,17 @@ def _front_beam(r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_min, 
             continue
         if has_rem and not rem[s, j] < rem[s, b] - thr:
             continue
+        if not fitted:          # the reference lines, once per candidate
+            fitted = True
+            if seg_l:
+                kl, lcx, lcy, ldx, ldy = _line_params(r, seg, s, lb, -1, n_fit, step)
+            if seg_r:
+                kr, rcx, rcy, rdx, rdy = _line_params(r, seg, s, rb, 1, n_fit, step)
         ref = np.inf
         if seg_l:
-            ref = _line_range(r, seg, s, lb, -1, n_fit, n_min, j, step, r[s, lb])
+            ref = _line_at(kl, lcx, lcy, ldx, ldy, lb, n_min, j, step, r[s, lb])
         if seg_r:
-            t = _line_range(r, seg, s, rb, 1, n_fit, n_min, j, step, r[s, rb])
+            t = _line_at(kr, rcx, rcy, rdx, rdy, rb, n_min, j, step, r[s, rb])
             if t < ref:
                 ref = t
         if rj < ref - dmin:
@@ -701,13 +726,13 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
             continue
         # a front this return may be mixing with: a nearer, darker beam
         # within its footprint, in front of the reference surface (a pole
-        # hit by one beam in front of a ceiling)
+        # hit by one beam in front of a ceiling).  Tested only where a rule
+        # below would keep the candidate (it costs two line fits)
         k_fp = 1
         if fp_factor > 0.0:
             k_fp = max(1, int(math.ceil((fp_exit + fp_div * rb0) / (rb0 * st))))
-        front_nb = front_margin >= 0.0 and _front_beam(
-            r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_fit_min, st, k_fp,
-            front_margin, dmin, thr)
+        known = False
+        front_nb = False
         # a mixture needs a depth edge: with segments on both sides within
         # dmin of each other (Ye Sec. II: front and background more than
         # 6 cm apart) only a return behind both (seen through a gap) can be
@@ -715,8 +740,13 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
         # beam between them is such an edge (the ceiling on both sides of a
         # pole is one surface)
         if (seg_l and seg_r and abs(ref_l - ref_r) < dmin
-                and rb0 < max(ref_l, ref_r) + dmin and not front_nb):
-            continue
+                and rb0 < max(ref_l, ref_r) + dmin):
+            known = True
+            front_nb = front_margin >= 0.0 and _front_beam(
+                r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_fit_min, st, k_fp,
+                front_margin, dmin, thr)
+            if not front_nb:
+                continue
         # a mixture lies off both its surfaces: a candidate on the line
         # through its reference beams, the two sides being one surface
         # (each segment's next beam outwards on that line too), is a point
@@ -734,16 +764,19 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
         # e.g. a pole's bright bottom face beside its grazed, darker side.
         # None holds beside a front beam: the returns on either side of a
         # pole hit by one beam are nearer than both references too
-        if front_margin >= 0.0 and not front_nb:
+        if front_margin >= 0.0:
             near = np.inf
             if has_l:
                 near = ref_l
             if has_r and ref_r < near:
                 near = ref_r
-            if rb0 < near - front_margin:
-                continue
-            if _front_surface(r, rem, has_rem, seg, s, b, k_fp, front_margin, plateau_rel):
-                continue
+            if rb0 < near - front_margin or _front_surface(r, rem, has_rem, seg, s, b, k_fp,
+                                                            front_margin, plateau_rel):
+                if not known:
+                    front_nb = _front_beam(r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r,
+                                           n_fit, n_fit_min, st, k_fp, front_margin, dmin, thr)
+                if not front_nb:
+                    continue
         cand[s, b] = True
         if has_rem:
             # one side only (scan border, no-echo gap): less evidence, so a
