@@ -54,15 +54,18 @@ Implementation choices beyond the paper (each a :class:`MixedConfig` field):
 - A candidate nearer than both references by more than
   ``front_margin_sigma`` sigma is kept: a mixture lies between its
   surfaces, so such a return is a small real object in front (a lamp, a
-  barrier pole), whose removal would overstate the clearance.  So is a
-  candidate within that margin of the nearest return around it (both
-  references and both neighbour beams): a front-surface point, e.g. a
-  pole's bright bottom face beside its grazed, darker side (a mixture
-  there has w ~ 0, its range error is inside the noise).  Neither holds
-  beside a neighbour beam nearer by the margin and darker by the
-  threshold: that beam is the front the candidate may be mixing with (a
-  pole hit by one beam has a mixed return on either side, each nearer
-  than both references; a mixture is brighter than its front too).
+  barrier pole), whose removal would overstate the clearance.  A mixture
+  has its front within its footprint, so a candidate nearer than every
+  beam there is kept too (a front-surface point, e.g. a pole's bright
+  bottom face beside its grazed, darker side), and so is one beside a
+  neighbour within that margin in range and ``plateau_rel`` in
+  reflectivity (one small surface seen by two beams; needs the RSSI
+  channel).  None of these holds beside a *front beam*: a beam within the
+  footprint nearer by the margin, darker by the threshold (a mixture is
+  brighter than its front) and in front of the reference surface at its
+  own beam by ``dmin_m``.  A pole hit by one beam has a mixed return on
+  either side, each nearer than both references; the pole beam is their
+  front.  A front beam also makes the depth edge the rule below asks for.
 - Three consecutive short beams of nearly equal range and reflectivity
   (``plateau_rel``) are a small real surface, never mixed pixels.
 - A candidate with a reference on one side only (scan border, no-echo gap)
@@ -208,10 +211,11 @@ class MixedConfig:
     #: a candidate nearer than both references by more than this many
     #: ``sigma_m`` is not a mixture of them (a mixed range lies between the
     #: front and the background, Ye Sec. II) but a small real object in
-    #: front, e.g. a lamp or a barrier pole: kept; so is one within this
-    #: margin of the nearest return around it (a front surface point).
-    #: Neither protects a candidate beside a neighbour beam nearer by this
-    #: margin and darker by the threshold (its front).  Negative disables.
+    #: front, e.g. a lamp or a barrier pole: kept; so is one nearer than
+    #: every beam within its footprint, or paired with a neighbour within
+    #: this margin (and plateau_rel in reflectivity).  None protects a
+    #: candidate beside a front beam (within the footprint, nearer by this
+    #: margin, darker by the threshold).  Negative disables all of them.
     front_margin_sigma: float = 3.0
     #: a candidate with a reference on one side only (the other is the scan
     #: border or a no-echo gap) must be this times dmin_m off it and exceed
