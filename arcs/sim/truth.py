@@ -360,6 +360,30 @@ class Truth:
         q = rowpt - self.origin_world
         return self.chainage_of(q[:, 0], q[:, 1], q[:, 2]), rowmin
 
+    def _clearance_grid(self, sid: int, chainage_m: float, u_line: float, uu: np.ndarray,
+                        half_m: float, ds: float):
+        """True clearance of structure ``sid``'s surfaces (inf where none)
+        over the cross-sections within ``half_m`` of ``chainage_m`` (the
+        road's s mapped to chainage along the line at offset ``u_line``)
+        and the offsets ``uu`` from the left border: (clr (n_s, n_u), U);
+        None where no cross-section is that near."""
+        w = self.world
+        found = self._overhead_of(sid)
+        if found is None:
+            return None
+        j, st, _ov, xa, xb = found
+        xi = np.arange(xa, xb + ds, ds)
+        pm = w.road_point(st.s0 + xi, np.full(xi.size, float(u_line))) - self.origin_world
+        cm = self.chainage_of(pm[:, 0], pm[:, 1], pm[:, 2])
+        xi = xi[np.abs(cm - chainage_m) <= half_m]
+        if xi.size == 0:
+            return None
+        S, U = np.meshgrid(st.s0 + xi, uu, indexing="ij")
+        p = w.road_point(S.ravel(), U.ravel())
+        zu, kk = w.underside(p[:, 0], p[:, 1])
+        mine = (kk >= 0) & (w.slab_struct[np.maximum(kk, 0)] == j)
+        return np.where(mine, zu - p[:, 2], np.inf).reshape(S.shape), U
+
     def tied_offsets(self, sid: int, lane: int, chainage_m: float, ref: float,
                      tol_m: float = 0.005, half_m: float = 1.0, ds: float = 0.05,
                      du: float = 0.01) -> np.ndarray:
@@ -372,28 +396,34 @@ class Truth:
         either: a measured minimum at any of these offsets is in the right
         place.  Empty where none is.
         """
-        w = self.world
-        found = self._overhead_of(sid)
-        if found is None:
-            return np.zeros(0)
-        j, st, _ov, xa, xb = found
         b = self.lane_bounds
         u0, u1 = b[lane - 1], b[lane]
-        # the road's s of the cross-sections near the chainage (the lane's
-        # middle line mapped to chainages)
-        xi = np.arange(xa, xb + ds, ds)
-        pm = w.road_point(st.s0 + xi, np.full(xi.size, 0.5 * (u0 + u1))) - self.origin_world
-        cm = self.chainage_of(pm[:, 0], pm[:, 1], pm[:, 2])
-        xi = xi[np.abs(cm - chainage_m) <= half_m]
-        if xi.size == 0:
+        # the cross-sections near the chainage along the lane's middle line
+        g = self._clearance_grid(sid, chainage_m, 0.5 * (u0 + u1), np.arange(u0, u1 + du, du),
+                                 half_m, ds)
+        if g is None:
             return np.zeros(0)
-        uu = np.arange(u0, u1 + du, du)
-        S, U = np.meshgrid(st.s0 + xi, uu, indexing="ij")
-        p = w.road_point(S.ravel(), U.ravel())
-        zu, kk = w.underside(p[:, 0], p[:, 1])
-        mine = (kk >= 0) & (w.slab_struct[np.maximum(kk, 0)] == j)
-        clr = np.where(mine, zu - p[:, 2], np.inf).reshape(S.shape)
+        clr, U = g
         return np.unique(U[clr <= ref + tol_m])
+
+    def clearance_near(self, sid: int, chainage_m: float, offset_m: float, lane: int | None = None,
+                       half_m: float = 0.15, ds: float = 0.01, du: float = 0.01) -> float:
+        """The real structure's clearance at a reported place: the smallest
+        true clearance of structure ``sid``'s surfaces within ``half_m``
+        along (chainage) and across (offset from the left border) of it,
+        scanned or not, and inside ``lane`` when given.  inf where nothing
+        of the structure is there.
+
+        A measured minimum well above it missed the structure's lowest part
+        there; one below the clean-beam truth but near this is the real
+        object seen only through slightly mixed beams.
+        """
+        uu = np.arange(offset_m - half_m, offset_m + half_m + du / 2, du)
+        if lane is not None:
+            b = self.lane_bounds
+            uu = np.unique(np.clip(uu, b[lane - 1], b[lane]))
+        g = self._clearance_grid(sid, chainage_m, offset_m, uu, half_m, ds)
+        return float(np.min(g[0])) if g is not None else np.inf
 
     def tied_chainages(self, sid: int, lane: int, tol_m: float = 0.005,
                        ref: float | None = None) -> np.ndarray:

@@ -337,6 +337,11 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
                            off_tied_err=_d_offset(tr, ts["id"], tl["lane"], fl, sc["clearance_m"], tie_m),
                            sensor=fl["sensor"], true_sensor=sc.get("sensor"))
                 row["z"] = row["err"] / max(fl["uncertainty_m"], 1e-6)
+                # against the real structure at the reported place (scanned
+                # or not): where the clean-beam truth is above the object,
+                # seen only through slightly mixed beams, this tells
+                row["real_err"] = fl["clearance_m"] - tr.clearance_near(
+                    ts["id"], c, fl["offset_from_left_border_m"], tl["lane"])
             rows.append(row)
         if fs:
             # lanes reported that the truth does not have (invented lanes)
@@ -367,7 +372,8 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
 
 def print_table(rows, lane_err=None, out=sys.stdout):  # pragma: no cover
     cols = ("structure", "kind", "found_kind", "lane", "true_scanned", "clearance", "err", "unc", "z",
-            "ch_err", "ch_tied_err", "off_err", "sensor", "true_sensor", "start_err", "end_err")
+            "ch_err", "ch_tied_err", "off_err", "sensor", "true_sensor", "start_err", "end_err",
+            "real_err")
     print(" ".join(f"{c:>11s}" for c in cols), file=out)
     for r in rows:
         vals = []
@@ -389,7 +395,7 @@ def scene_of(session_dir) -> str:
 
 SUMMARY_COLS = ("scene", "sess", "struct", "invent", "kind_ok", "lanes", "le15mm", "max_err", "rms",
                 "bias", "max_z", "in_3sig", "ch_1m", "ch2_1m", "ch_pt_1m", "off_0.2", "max_doff", "bnd_0.2",
-                "max_dbnd", "n_lanes_ok", "extra_ln")
+                "max_dbnd", "n_lanes_ok", "extra_ln", "real_hi", "real_le15")
 
 
 def summarize(evals) -> str:
@@ -415,7 +421,10 @@ def summarize(evals) -> str:
     where the underside is level across the lane); fraction of cross-sections whose
     lane boundaries are all within 0.2 m, their max error (m); fraction of
     cross-sections with the right number of lanes (an invented lane fails);
-    lanes reported under structures that the truth does not have.
+    lanes reported under structures that the truth does not have; max of
+    measured minus the real structure's clearance near the reported place
+    (mm, :meth:`arcs.sim.truth.Truth.clearance_near`) and the lanes within
+    15 mm of it.
     """
     by = {}
     for scene, rows, le in evals:
@@ -448,6 +457,7 @@ def summarize(evals) -> str:
         mb = [x["max_err"] for x in les if x.get("max_err") is not None]
         nl = [x["right_count"] for x in les if "right_count" in x]
         extra = sum(len(r.get("extra_lanes") or []) for r in st.values())
+        real = np.array([r["real_err"] for r in meas if np.isfinite(r.get("real_err", np.nan))])
         def f(a, k):
             return f"{k(a):.3f}" if len(a) else "-"
 
@@ -458,7 +468,8 @@ def summarize(evals) -> str:
                 f"{1000 * e.mean():+.1f}" if e.size else "-",
                 f"{np.abs(z).max():.2f}" if z.size else "-",
                 f(z, lambda a: np.mean(np.abs(a) <= 3)), f(ch, np.mean), f(ch2, np.mean), f(chp, np.mean),
-                f(offt, np.mean), f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min), str(extra)]
+                f(offt, np.mean), f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min), str(extra),
+                f"{1000 * real.max():+.1f}" if real.size else "-", str(int(np.sum(np.abs(real) <= 0.015)))]
         return vals
 
     table = [list(SUMMARY_COLS)] + [line(k, d) for k, d in by.items()]
@@ -479,6 +490,9 @@ def summarize(evals) -> str:
         "  0.2 m; max_dbnd: m, their max error; n_lanes_ok: min fraction of cross-sections with the",
         "  true number of lanes; extra_ln: lanes reported under a structure that the truth lacks",
         "struct: true structures found; invent: found structures overlapping no true one",
+        "real_hi: mm, max of measured - the real structure's clearance within 0.15 m of the reported",
+        "  place (scanned or not; positive: reported above the object there); real_le15: lanes within",
+        "  15 mm of it",
     ]
     return "\n".join(out + note) + "\n"
 

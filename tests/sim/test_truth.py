@@ -41,6 +41,23 @@ def test_lane_profile_and_tied_chainages(sample_session):
                     tr.clearance(np.array([sc["x"]]), np.array([sc["y"]]))[0] > sc["clearance_m"] + 0.004
 
 
+def test_clearance_near(sample_session):
+    tr = load_truth(sample_session)
+    for st in tr.structures:
+        for ln in st["lanes"]:
+            d = ln["dense"]
+            if d is None:
+                continue
+            # at the lane's dense minimum: that minimum (the grid is 1 cm)
+            near = tr.clearance_near(st["id"], d["chainage_m"], d["offset_m"], ln["lane"])
+            assert d["clearance_m"] - 1e-9 <= near <= d["clearance_m"] + 0.002
+            # inside the lane the structure is nowhere below the lane minimum
+            assert tr.clearance_near(st["id"], d["chainage_m"] + 0.4, d["offset_m"], ln["lane"]) >= \
+                d["clearance_m"] - 0.002
+            # nothing of the structure far from it
+            assert tr.clearance_near(st["id"], st["end_chainage_m"] + 50.0, d["offset_m"]) == np.inf
+
+
 def test_tied_offsets(sample_session):
     tr = load_truth(sample_session)
     b = tr.lane_bounds
