@@ -361,12 +361,15 @@ class Truth:
         return self.chainage_of(q[:, 0], q[:, 1], q[:, 2]), rowmin
 
     def _clearance_grid(self, sid: int, chainage_m: float, u_line: float, uu: np.ndarray,
-                        half_m: float, ds: float):
+                        half_m: float, ds: float, at_surface: bool = False):
         """True clearance of structure ``sid``'s surfaces (inf where none)
         over the cross-sections within ``half_m`` of ``chainage_m`` (the
         road's s mapped to chainage along the line at offset ``u_line``)
         and the offsets ``uu`` from the left border: (clr (n_s, n_u), U);
-        None where no cross-section is that near."""
+        None where no cross-section is that near.  ``at_surface``: a place
+        counts by the chainage of its point on the structure's underside
+        (the cross-section plane is normal to the drive: on a grade an
+        underside point 4.7 m up lies ~0.2 m along from its road point)."""
         w = self.world
         found = self._overhead_of(sid)
         if found is None:
@@ -375,13 +378,16 @@ class Truth:
         xi = np.arange(xa, xb + ds, ds)
         pm = w.road_point(st.s0 + xi, np.full(xi.size, float(u_line))) - self.origin_world
         cm = self.chainage_of(pm[:, 0], pm[:, 1], pm[:, 2])
-        xi = xi[np.abs(cm - chainage_m) <= half_m]
+        xi = xi[np.abs(cm - chainage_m) <= half_m + (1.0 if at_surface else 0.0)]
         if xi.size == 0:
             return None
         S, U = np.meshgrid(st.s0 + xi, uu, indexing="ij")
         p = w.road_point(S.ravel(), U.ravel())
         zu, kk = w.underside(p[:, 0], p[:, 1])
         mine = (kk >= 0) & (w.slab_struct[np.maximum(kk, 0)] == j)
+        if at_surface and mine.any():
+            q = np.column_stack([p[mine, 0], p[mine, 1], zu[mine]]) - self.origin_world
+            mine[mine] = np.abs(self.chainage_of(q[:, 0], q[:, 1], q[:, 2]) - chainage_m) <= half_m
         return np.where(mine, zu - p[:, 2], np.inf).reshape(S.shape), U
 
     def tied_offsets(self, sid: int, lane: int, chainage_m: float, ref: float,
@@ -422,7 +428,7 @@ class Truth:
         if lane is not None:
             b = self.lane_bounds
             uu = np.unique(np.clip(uu, b[lane - 1], b[lane]))
-        g = self._clearance_grid(sid, chainage_m, offset_m, uu, half_m, ds)
+        g = self._clearance_grid(sid, chainage_m, offset_m, uu, half_m, ds, at_surface=True)
         return float(np.min(g[0])) if g is not None else np.inf
 
     def tied_chainages(self, sid: int, lane: int, tol_m: float = 0.005,

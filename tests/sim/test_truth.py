@@ -56,6 +56,14 @@ def test_clearance_near(sample_session):
                 d["clearance_m"] - 0.002
             # nothing of the structure far from it
             assert tr.clearance_near(st["id"], st["end_chainage_m"] + 50.0, d["offset_m"]) == np.inf
+            # a scanned point lies on the structure: the structure around it
+            # is nowhere higher than the point (its cross-section is the one
+            # of the underside point, not of the road below it: on a grade
+            # the two are apart)
+            sc = (ln.get("scanned") or {}).get("overall")
+            if sc:
+                assert tr.clearance_near(st["id"], sc["chainage_m"], sc["offset_m"], ln["lane"],
+                                         half_m=0.03) <= sc["clearance_m"] + 0.002
 
 
 def test_tied_offsets(sample_session):
