@@ -331,6 +331,21 @@ class _PostedLike:
     clearance_m: float
 
 
+def _coverage(cov, units) -> list[str]:
+    """Per scanner, how densely it sampled the structure along the drive
+    (results.json ``coverage``): 'lms111 every 0.39 m (largest gap 0.62 m)'."""
+    out = []
+    for name, c in sorted((cov or {}).items()):
+        c = c or {}
+        sp, gap = _fnum(c.get("spacing_m")), _fnum(c.get("max_gap_m"))
+        if sp is not None:
+            out.append(f"{name} every {units.dist(sp)}" + (f" (largest gap {units.dist(gap)})"
+                                                             if gap is not None else ""))
+        elif c.get("scans") == 1:
+            out.append(f"{name} one scan")
+    return out
+
+
 def _png_uri(data: bytes | None) -> str | None:
     return None if not data else "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
@@ -421,7 +436,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                "posted_m": posted_m,
                "posted_names": [p.name for p in signs],
                "margin": units.delta(min_m - posted_m) if posted_m is not None and min_m is not None else "",
-               "status": status}
+               "status": status, "coverage": _coverage(s.get("coverage"), units)}
         rows.append(row)
         det = survey.details.get(sid)
         sec = {"row": row, "xs": [], "xs_missing": [], "profile": "", "plan": "", "viewer": None, "png": None}

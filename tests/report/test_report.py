@@ -214,6 +214,27 @@ def test_unseen_road_side_is_a_caution(tmp_path):
         line.replace("&#39;", "'")
 
 
+def test_structure_coverage_is_stated(tmp_path):
+    # how far apart each scanner's scans were along the structure (field
+    # fact: a thin object can fall between two scans)
+    out = make_output(tmp_path, with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    res["structures"][0]["coverage"] = {
+        "lms111": {"scans": 12, "spacing_m": 0.389, "max_gap_m": 0.617, "points": 4000},
+        "lms4000": {"scans": 0, "spacing_m": None, "max_gap_m": None, "points": 0},
+        "lms511": {"scans": 1, "spacing_m": None, "max_gap_m": None, "points": 90}}
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    first = html[html.index('id="structure-1"'):]
+    first = first[:first.index("</section>")]
+    assert "Scans along the structure: lms111 every 0.39 m (largest gap 0.62 m); lms511 one scan." in first
+    assert "lms4000 every" not in first            # it did not see the structure
+    if len(res["structures"]) > 1:                  # no coverage given: no line
+        second = html[html.index(f'id="structure-{res["structures"][1]["id"]}"'):]
+        assert "Scans along the structure" not in second[:second.index("</section>")]
+
+
 def test_posted_value_from_results_json(tmp_path):
     """arcs process attaches the posted sign to a structure (name, posted_clearance_m): the report uses it."""
     out = make_output(tmp_path, with_session=False)
