@@ -728,29 +728,6 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
             c = lo <= dr <= dmax
         if not c:
             continue
-        # a front this return may be mixing with: a nearer, darker beam
-        # within its footprint, in front of the reference surface (a pole
-        # hit by one beam in front of a ceiling).  Tested only where a rule
-        # below would keep the candidate (it costs two line fits)
-        k_fp = 1
-        if fp_factor > 0.0:
-            k_fp = max(1, int(math.ceil((fp_exit + fp_div * rb0) / (rb0 * st))))
-        known = False
-        front_nb = False
-        # a mixture needs a depth edge: with segments on both sides within
-        # dmin of each other (Ye Sec. II: front and background more than
-        # 6 cm apart) only a return behind both (seen through a gap) can be
-        # one; e.g. a bright lane line on a grazing road is not.  A front
-        # beam between them is such an edge (the ceiling on both sides of a
-        # pole is one surface)
-        if (seg_l and seg_r and abs(ref_l - ref_r) < dmin
-                and rb0 < max(ref_l, ref_r) + dmin):
-            known = True
-            front_nb = front_margin >= 0.0 and _front_beam(
-                r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_fit_min, st, k_fp,
-                front_margin, dmin, thr)
-            if not front_nb:
-                continue
         # a mixture lies off both its surfaces: a candidate on the line
         # through its reference beams, the two sides being one surface
         # (each segment's next beam outwards on that line too), is a point
@@ -758,29 +735,42 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
         if surf_k >= 0.0 and seg_l and seg_r and _on_surface(r, seg, s, lb, rb, b, st,
                                                              surf_k * sigma):
             continue
-        # a mixture lies between its surfaces (r_f + w (r_b - r_f), Ye Sec.
-        # II), its front within its footprint: a return nearer than every
-        # reference is a real object in front (a lamp, a pole), one nearer
-        # than every beam within its footprint has no front to mix with,
-        # and one beside a beam at its range and reflectivity (within the
-        # margin and plateau_rel) is a small surface seen by two beams (a
-        # mixture's range and intensity change with w from beam to beam);
-        # e.g. a pole's bright bottom face beside its grazed, darker side.
-        # None holds beside a front beam: the returns on either side of a
-        # pole hit by one beam are nearer than both references too
-        if front_margin >= 0.0:
+        # a mixture needs a depth edge: with segments on both sides within
+        # dmin of each other (Ye Sec. II: front and background more than
+        # 6 cm apart) only a return behind both (seen through a gap) can be
+        # one; e.g. a bright lane line on a grazing road is not
+        keep = (seg_l and seg_r and abs(ref_l - ref_r) < dmin
+                and rb0 < max(ref_l, ref_r) + dmin)
+        k_fp = 1
+        if fp_factor > 0.0:
+            k_fp = max(1, int(math.ceil((fp_exit + fp_div * rb0) / (rb0 * st))))
+        if front_margin >= 0.0 and not keep:
+            # a mixture lies between its surfaces (r_f + w (r_b - r_f), Ye
+            # Sec. II), its front within its footprint: a return nearer than
+            # every reference is a real object in front (a lamp, a pole),
+            # one nearer than every beam within its footprint has no front
+            # to mix with, and one beside a beam at its range and
+            # reflectivity (within the margin and plateau_rel) is a small
+            # surface seen by two beams (a mixture's range and intensity
+            # change with w from beam to beam); e.g. a pole's bright bottom
+            # face beside its grazed, darker side
             near = np.inf
             if has_l:
                 near = ref_l
             if has_r and ref_r < near:
                 near = ref_r
-            if rb0 < near - front_margin or _front_surface(r, rem, has_rem, seg, s, b, k_fp,
-                                                            front_margin, plateau_rel):
-                if not known:
-                    front_nb = _front_beam(r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r,
-                                           n_fit, n_fit_min, st, k_fp, front_margin, dmin, thr)
-                if not front_nb:
-                    continue
+            keep = rb0 < near - front_margin or _front_surface(r, rem, has_rem, seg, s, b, k_fp,
+                                                                front_margin, plateau_rel)
+        # none of these holds beside a front this return may be mixing with:
+        # a nearer, darker beam within its footprint, in front of the
+        # reference surface (a pole hit by one beam in front of a ceiling:
+        # the returns on either side are nearer than both references, and
+        # the ceiling on both sides is one surface).  Tested last: it costs
+        # two line fits
+        if keep and not (front_margin >= 0.0 and _front_beam(
+                r, rem, has_rem, seg, s, b, lb, rb, seg_l, seg_r, n_fit, n_fit_min, st, k_fp,
+                front_margin, dmin, thr)):
+            continue
         cand[s, b] = True
         if has_rem:
             # one side only (scan border, no-echo gap): less evidence, so a
