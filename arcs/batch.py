@@ -135,7 +135,7 @@ def run_batch(sessions, out, *, scheduler: str | None = None, workers: int = 2,
 _CSV_FIELDS = ["session", "session_dir", "structure", "kind", "name", "start_chainage_m",
                "end_chainage_m", "lane", "clearance_m", "uncertainty_m", "chainage_m",
                "from_start_m", "offset_from_left_border_m", "sensor", "posted_clearance_m",
-               "below_posted"]
+               "below_posted", "may_be_lower_by_m"]
 
 
 def write_network_summary(out: Path, results: list[BatchResult]) -> None:
@@ -169,6 +169,8 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
                         "sensor": lane["sensor"],
                         "posted_clearance_m": s.get("posted_clearance_m", ""),
                         "below_posted": bool(s.get("below_posted", False)),
+                        # a thin part seen in another lane hangs this much lower
+                        "may_be_lower_by_m": (lane.get("may_be_lower") or {}).get("by_m", ""),
                     })
             info["min_clearance_m"] = min(mins) if mins else None
         sessions.append(info)

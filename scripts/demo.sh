@@ -38,6 +38,11 @@ else:
         print(f"{s['id']:>3} {s['kind']:<9} {s['start_chainage_m']:>8.2f} {s['end_chainage_m']:>8.2f} "
               f"{l['lane']:>4} {l['clearance_m']:>8.3f} {l['uncertainty_m']:>7.3f} {l['chainage_m']:>8.2f} "
               f"{l['from_start_m']:>8.2f} {l['offset_from_left_border_m']:>7.2f}  {l['sensor']}")
+    for s, l in rows:
+        m = l.get("may_be_lower")
+        if m:
+            print(f"CHECK: structure {s['id']} lane {l['lane']} may be lower: a thin part seen in lane "
+                  f"{m['lane']} hangs {m['by_m']:.3f} m below its minimum and could have fallen between its scans")
     for s in res.get("structures", []):
         if s.get("below_posted"):
             print(f"WARNING: structure {s['id']} ({s.get('name', s['kind'])}) measures below its posted clearance")

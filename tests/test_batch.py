@@ -1,6 +1,7 @@
 """arcs batch: two sessions on a 2-worker LocalCluster on loopback give the
 same results as processing them one after the other."""
 
+import csv
 import json
 import shutil
 import subprocess
@@ -55,6 +56,11 @@ def test_dask_equals_sequential(two_sessions, tmp_path):
     n_rows = sum(len(st["lanes"]) for s in (a, b)
                  for st in json.loads((par / s.name / "results.json").read_text())["structures"])
     assert len(csv_lines) == 1 + n_rows
+    # with each lane's may_be_lower (a thin part seen in another lane), as in results.json
+    want = [str((ln.get("may_be_lower") or {}).get("by_m", "")) for s in (a, b)
+            for st in json.loads((par / s.name / "results.json").read_text())["structures"] for ln in st["lanes"]]
+    got = [r["may_be_lower_by_m"] for r in csv.DictReader(csv_lines)]
+    assert got == want
     index = (par / "index.html").read_text()
     assert "run-a" in index and "run-b" in index
 

@@ -33,7 +33,15 @@ finds the structures and measures every lane:
    a thin object gave only a few points), road fit standard error,
    calibration (offset + angle x lateral lever), a term growing with the
    distance from the nearest road point or wheel track where the road was
-   not seen, and half the refit's change.
+   not seen, and half the refit's change;
+6. thin parts: the scans of the reporting scanner that hit the lane's
+   lowest part are counted (``min_scans``); spanning no more than one
+   profile-scanner spacing along the road, the part is thin
+   (``thin_minimum``: parts like it can fall between scans).  A lane whose
+   minimum stands higher than another lane's thin lowest part (underside
+   heights, by more than ``thin_margin_m`` and 3 sigma) may hold one that
+   fell between its scans: ``may_be_lower`` {lane, by_m}.  A lane whose
+   thin parts no scan hit at all, in any lane, cannot be told.
 
 A profile scanner mounted with its blind sector toward one side (rolled to
 look over the roof) never sees the road there (:func:`unseen_road_sides`,
@@ -101,6 +109,14 @@ DEFAULTS = dict(
     side_max_m=0.3,          # ... up to this high above it
     refit_grow=2.0,          # the minimum's refit neighbourhood, x the fit neighbourhood
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
+    # thin parts: a lane's lowest part seen by scans spanning no more than
+    # one profile scan spacing along the road could have fallen between
+    # scans; a lane whose minimum stands higher than such a part of another
+    # lane (underside heights, by more than thin_margin_m and 3 sigma) may
+    # hold one that did
+    thin_window_m=1.0,        # along (each way) where the lowest part's scans are counted
+    thin_band_k=3.0,          # ... points within this many sigma (+1 cm) of the minimum
+    thin_margin_m=0.05,
     posted_match_m=150.0,
     # a side of the road the profile scanner's mounting cannot see (its blind
     # sector covers it): overhead points this far across on that side still
@@ -1323,6 +1339,14 @@ class Analyser:
                                spacing_m=float(np.median(d)) if d.size else None,
                                max_gap_m=float(d.max()) if d.size else None,
                                points=int(groups.sensor(k).size))
+        # each scanner's scan spacing here (over the structure and 2 m
+        # either side: a barrier 0.4 m deep holds one profile scan)
+        self._spacing = {}
+        for k, name in enumerate(self.sensors):
+            ss = np.sort(sc_s[(sc_sensor == k) & (sc_s >= s0 - 2.0) & (sc_s <= s1 + 2.0)])
+            self._spacing[name] = float(np.median(np.diff(ss))) if ss.size > 1 else None
+            if cover[name]["scans"] and self._spacing[name] is not None:
+                cover[name]["spacing_near_m"] = self._spacing[name]
         entry["coverage"] = cover
         road_seen = {}
         for ln in range(1, n_lanes + 1):
@@ -1336,6 +1360,7 @@ class Analyser:
             det["lanes"].append(lane_det)
             road_seen[str(ln)] = seen
         entry["road_seen"] = road_seen
+        self._thin_parts(entry["lanes"], det["lanes"])
         if self.unseen_sides:
             # the profile scanner could not see the road on this side: lanes
             # beyond the vehicle's own there were not surveyed
@@ -1442,6 +1467,8 @@ class Analyser:
                                                ov["v"][i:i + 1] - self._sensor_v(k))[0],
                                      0.5 * abs(clr_refit - clr)))
                 clr = clr_refit
+        hr_i = float(self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0])
+        scans = self._lowest_scans(ln, ov, groups, i, clr, hr_i)
         left_v = self._left_v(ov, i)
         entry = dict(lane=int(ln), clearance_m=round(float(clr), 4), uncertainty_m=round(float(unc), 4),
                      chainage_m=round(float(_s_of(ov, i)), 3),
@@ -1492,7 +1519,8 @@ class Analyser:
                         fit_sensor=pk_, min_chainage_m=float(_s_of(ov, i)),
                         min_offset_m=float(left_v - ov["v"][i]), min_clearance_m=float(clr),
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
-                        min_h_m=float(ov["h"][i]))
+                        min_h_m=float(ov["h"][i]), min_underside_h_m=float(clr) + hr_i,
+                        min_scans=scans)
         seen = self._road_seen(ov["sh"][i], ln)
         entry["road_seen"] = seen
         # a boundary of this lane that the profile scanner never saw (it lay
@@ -1502,6 +1530,66 @@ class Analyser:
         if ln < lm.inferred.shape[1] and (lm.inferred[r, ln - 1] or lm.inferred[r, ln]):
             entry["boundary_inferred"] = True
         return entry, lane_det, seen
+
+    def _lowest_scans(self, ln, ov, groups, i, clr, hr_i) -> dict:
+        """Per sensor, how many of its scans hit lane ln's lowest part: its
+        points near the minimum (within thin_window_m along) whose clearance
+        is within thin_band_k sigma (+1 cm) of the lane's, counted as runs
+        along the road more than half a scan spacing apart.
+
+        The points' clearance is their height above their own scan's road
+        profile (``hq``), shifted by that profile's offset from the fitted
+        road at the minimum."""
+        o = self.o
+        shift = (float(ov["h"][i]) - float(ov["hq"][i])) - hr_i   # quick road - fitted road at i
+        sh_i = float(ov["sh"][i])
+        out = {}
+        for k, name in enumerate(self.sensors):
+            if groups.lane_sensor(ln, k).size == 0:
+                continue
+            pk, along = self._sensor_points(k, groups, ov)
+            idx = pk[along.near(np.array([sh_i]), o["thin_window_m"])]   # a few scans, not a tunnel's
+            idx = idx[ov["lane"][idx] == ln]
+            sh = ov["sh"][idx]
+            band = o["thin_band_k"] * _opt(o, "sigma", self.roles[name]) + 0.01
+            low = (np.abs(sh - sh_i) <= o["thin_window_m"]) & (ov["hq"][idx] + shift <= clr + band)
+            if not low.any():
+                continue
+            sp = self._spacing.get(name) or 0.0
+            runs = np.sort(sh[low])
+            out[name] = int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1
+        return out
+
+    def _thin_parts(self, lanes, lane_dets) -> None:
+        """The thin-part check of a structure's lanes (see DEFAULTS): adds
+        ``min_scans`` and ``thin_minimum`` to each lane entry and
+        ``may_be_lower`` {lane, by_m} where another lane's thin lowest part
+        hangs lower than this lane's minimum."""
+        o = self.o
+        spacing = self._spacing
+        prof = [spacing[n] for n in self.sensors if self.roles[n] != "detail" and spacing.get(n)]
+        sp_p = max(prof) if prof else None
+        info = []
+        for le, ld in zip(lanes, lane_dets, strict=True):
+            name = le["sensor"]
+            n = int(ld["min_scans"].get(name, 0))
+            le["min_scans"] = n
+            sp_k = spacing.get(name)
+            # seen over no more than one profile scan spacing along the road
+            thin = n >= 1 and sp_p is not None and (n * (sp_k or np.inf) <= 1.01 * sp_p or n == 1)
+            if thin:
+                le["thin_minimum"] = True
+            info.append((le, thin, ld["min_underside_h_m"]))
+        for le, _thin, h in info:
+            worst = None
+            for lt, thin, ht in info:
+                if lt is le or not thin:
+                    continue
+                margin = max(o["thin_margin_m"], 3.0 * float(np.hypot(le["uncertainty_m"], lt["uncertainty_m"])))
+                if h - ht > margin and (worst is None or h - ht > worst[1]):
+                    worst = (lt["lane"], h - ht)
+            if worst is not None:
+                le["may_be_lower"] = dict(lane=int(worst[0]), by_m=round(float(worst[1]), 3))
 
     def _support_radius(self, k, q_v, q_h):
         """Per query, the 3D radius within which the next beams of its scan

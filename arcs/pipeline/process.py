@@ -66,7 +66,8 @@ OUTPUT_FILES = ("results.json", "clearances.csv", "model.ply", "points.parquet",
                 "report.html", "report.pdf")
 
 CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lane", "clearance_m",
-              "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor")
+              "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
+              "may_be_lower_by_m")     # the last: an extension (results.json may_be_lower.by_m)
 
 
 @dataclass
@@ -843,6 +844,7 @@ def _write_csv(path: Path, structures) -> None:
                        "start_chainage_m": s.get("start_chainage_m"),
                        "end_chainage_m": s.get("end_chainage_m")}
                 row.update(lane)
+                row["may_be_lower_by_m"] = (lane.get("may_be_lower") or {}).get("by_m", "")
                 w.writerow(row)
 
 

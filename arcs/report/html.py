@@ -338,12 +338,44 @@ def _coverage(cov, units) -> list[str]:
     for name, c in sorted((cov or {}).items()):
         c = c or {}
         sp, gap = _fnum(c.get("spacing_m")), _fnum(c.get("max_gap_m"))
-        if sp is not None:
+        if c.get("points") == 0:
+            if c.get("scans"):
+                out.append(f"{name} no return from it")    # out of its reach
+        elif sp is not None:
             out.append(f"{name} every {units.dist(sp)}" + (f" (largest gap {units.dist(gap)})"
                                                              if gap is not None else ""))
         elif c.get("scans") == 1:
-            out.append(f"{name} one scan")
+            near = _fnum(c.get("spacing_near_m"))
+            out.append(f"{name} one scan" + (f" ({units.dist(near)} apart here)" if near is not None else ""))
     return out
+
+
+def _lanes_text(nums) -> str:
+    nums = [str(n) for n in nums]
+    return ("lane " if len(nums) == 1 else "lanes ") + (nums[0] if len(nums) == 1 else
+                                                       ", ".join(nums[:-1]) + " and " + nums[-1])
+
+
+def _thin_parts_note(lanes, cov, units) -> str | None:
+    """The caution for lanes that may be lower than measured (results.json
+    ``may_be_lower``): another lane's minimum rests on a part thin along the
+    road, seen by one or a few scans, that hangs lower than theirs."""
+    low = sorted((ln for ln in lanes if isinstance(ln.get("may_be_lower"), dict)
+                  and _fnum(ln["may_be_lower"].get("by_m")) is not None), key=lambda x: int(x["lane"]))
+    if not low:
+        return None
+    refs = sorted({int(ln["may_be_lower"]["lane"]) for ln in low})
+    by = [units.dist(_fnum(ln["may_be_lower"]["by_m"]), 3) for ln in low]
+    by = by[0] if len(by) == 1 else ", ".join(by[:-1]) + " and " + by[-1]
+    one = len(low) == 1
+    who = _lanes_text([int(x["lane"]) for x in low])
+    spacing = _coverage(cov, units)
+    return (f"{who[0].upper() + who[1:]} may be lower than measured. The minimum of {_lanes_text(refs)} "
+            f"rests on a part thin along the road (seen by one or a few scans) that hangs {by} lower than "
+            f"{'its minimum' if one else 'their minima'}; such a part over "
+            f"{'it' if one else 'them'} could have fallen between scans"
+            + (f" ({'; '.join(spacing)})" if spacing else "")
+            + ". Check on site or survey again more slowly.")
 
 
 def _png_uri(data: bytes | None) -> str | None:
@@ -408,6 +440,9 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
             cautions.append(f"{name} (structure {sid}): the profile scanner's mounting does not see the road "
                             f"on {where} of the vehicle; lanes beyond the one driven on that side were not "
                             f"surveyed and are not reported")
+        thin_note = _thin_parts_note(lanes, s.get("coverage"), units)
+        if thin_note:
+            cautions.append(f"{name} (structure {sid}): {thin_note}")
         lane_rows = []
         for ln in lanes:
             c = _fnum(ln["clearance_m"])
@@ -423,6 +458,8 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                 "signed": rule.label(sg),
                 "below": posted_m is not None and c is not None and c < posted_m,
                 "lowest": c is not None and c == min_m,
+                "thin": ln.get("thin_minimum") is True,
+                "may_be_lower": _fnum((ln.get("may_be_lower") or {}).get("by_m")),
             }
             lane_rows.append(lrow)
         row = {"id": sid, "name": name, "kind": str(s.get("kind", "")),
@@ -436,7 +473,10 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                "posted_m": posted_m,
                "posted_names": [p.name for p in signs],
                "margin": units.delta(min_m - posted_m) if posted_m is not None and min_m is not None else "",
-               "status": status, "coverage": _coverage(s.get("coverage"), units)}
+               "status": status, "coverage": _coverage(s.get("coverage"), units),
+               "thin": [f"lane {ln['lane']} ({ln.get('min_scans', 1)} {ln.get('sensor', '')} "
+                        f"scan{'s' if int(ln.get('min_scans', 1)) != 1 else ''})"
+                        for ln in lanes if ln.get("thin_minimum") is True]}
         rows.append(row)
         det = survey.details.get(sid)
         sec = {"row": row, "xs": [], "xs_missing": [], "profile": "", "plan": "", "viewer": None, "png": None}

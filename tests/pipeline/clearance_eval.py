@@ -342,6 +342,11 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
                 # seen only through slightly mixed beams, this tells
                 row["real_err"] = fl["clearance_m"] - tr.clearance_near(
                     ts["id"], c, fl["offset_from_left_border_m"], tl["lane"])
+                # against the real structure's minimum over the whole lane
+                # (scanned or not: a part that fell between scans counts),
+                # and whether the lane said it may be lower (thin parts)
+                row["dense_err"] = fl["clearance_m"] - tl["dense"]["clearance_m"]
+                row["flag"] = "lower" if fl.get("may_be_lower") else ("thin" if fl.get("thin_minimum") else "-")
             rows.append(row)
         if fs:
             # lanes reported that the truth does not have (invented lanes)
@@ -373,7 +378,7 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
 def print_table(rows, lane_err=None, out=sys.stdout):  # pragma: no cover
     cols = ("structure", "kind", "found_kind", "lane", "true_scanned", "clearance", "err", "unc", "z",
             "ch_err", "ch_tied_err", "off_err", "sensor", "true_sensor", "start_err", "end_err",
-            "real_err")
+            "real_err", "dense_err", "flag")
     print(" ".join(f"{c:>11s}" for c in cols), file=out)
     for r in rows:
         vals = []
@@ -395,7 +400,7 @@ def scene_of(session_dir) -> str:
 
 SUMMARY_COLS = ("scene", "sess", "struct", "invent", "kind_ok", "lanes", "le15mm", "max_err", "rms",
                 "bias", "max_z", "in_3sig", "ch_1m", "ch2_1m", "ch_pt_1m", "off_0.2", "max_doff", "bnd_0.2",
-                "max_dbnd", "n_lanes_ok", "extra_ln", "real_hi", "real_le15")
+                "max_dbnd", "n_lanes_ok", "extra_ln", "real_hi", "real_le15", "miss50", "miss_flag", "flag_ok")
 
 
 def summarize(evals) -> str:
@@ -458,6 +463,9 @@ def summarize(evals) -> str:
         nl = [x["right_count"] for x in les if "right_count" in x]
         extra = sum(len(r.get("extra_lanes") or []) for r in st.values())
         real = np.array([r["real_err"] for r in meas if np.isfinite(r.get("real_err", np.nan))])
+        miss = [r for r in meas if r.get("dense_err", 0.0) > 0.05]
+        flagged = [r for r in meas if r.get("flag") == "lower"]
+
         def f(a, k):
             return f"{k(a):.3f}" if len(a) else "-"
 
@@ -469,7 +477,9 @@ def summarize(evals) -> str:
                 f"{np.abs(z).max():.2f}" if z.size else "-",
                 f(z, lambda a: np.mean(np.abs(a) <= 3)), f(ch, np.mean), f(ch2, np.mean), f(chp, np.mean),
                 f(offt, np.mean), f(doff, np.max), f(bnd, np.min), f(mb, np.max), f(nl, np.min), str(extra),
-                f"{1000 * real.max():+.1f}" if real.size else "-", str(int(np.sum(np.abs(real) <= 0.015)))]
+                f"{1000 * real.max():+.1f}" if real.size else "-", str(int(np.sum(np.abs(real) <= 0.015))),
+                str(len(miss)), str(sum(r.get("flag") == "lower" for r in miss)),
+                f"{sum(r.get('dense_err', 0.0) > 0.05 for r in flagged)}/{len(flagged)}"]
         return vals
 
     table = [list(SUMMARY_COLS)] + [line(k, d) for k, d in by.items()]
@@ -493,6 +503,9 @@ def summarize(evals) -> str:
         "real_hi: mm, max of measured - the real structure's clearance within 0.15 m of the reported",
         "  place (scanned or not; positive: reported above the object there); real_le15: lanes within",
         "  15 mm of it",
+        "miss50: lanes reading more than 50 mm above the real structure's minimum over the lane",
+        "  (scanned or not: a thin part between scans); miss_flag: of those, lanes that said",
+        "  may_be_lower; flag_ok: lanes saying may_be_lower that do read > 50 mm high / all saying it",
     ]
     return "\n".join(out + note) + "\n"
 

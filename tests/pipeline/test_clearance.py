@@ -125,6 +125,38 @@ def test_flat_plate_seen_by_one_scan_is_fitted_as_a_surface():
     assert abs(np.mean(errs)) < 0.004, errs
 
 
+@pytest.mark.parametrize("pole, thin_lane, sensor", [
+    ((55.5, 55.6, -1.0, -3.8, 4.38), 2, "lms111"),     # a sign plate over lane 2: one profile scan
+    ((55.5, 55.6, 0.9, 1.0, 4.38), 1, "lms4000"),      # a pole over lane 1: a few detail scans
+])
+def test_a_lane_higher_than_a_thin_part_elsewhere_may_be_lower(pole, thin_lane, sensor):
+    # a part 0.1 m thin along the road, seen in one lane only: that lane's
+    # minimum rests on it (thin_minimum); the other lane reads the deck,
+    # 0.2 m higher, and might hold such a part between the profile scans
+    # (0.4 m apart here): it says so, with how much lower the part hangs
+    sc = Scene(poles=(pole,), lane_change=(70, 110, -3.5), length_m=150, seed=0)
+    res, truth, _ = _run(sc)
+    got = _check_against_truth(res, truth)
+    thin, other = got[thin_lane], got[3 - thin_lane]
+    assert thin["sensor"] == sensor
+    assert thin.get("thin_minimum") is True and "may_be_lower" not in thin
+    assert 1 <= thin["min_scans"] <= 2
+    assert other["min_scans"] >= 3 and "thin_minimum" not in other
+    assert other["may_be_lower"]["lane"] == thin_lane
+    assert 0.17 < other["may_be_lower"]["by_m"] < 0.27
+
+
+def test_no_thin_part_no_warning():
+    # a deck alone, and a girder 0.6 m wide across lane 2 (two profile scans
+    # or more): no lane rests on a thin part, none may be lower
+    for sc in (Scene(lane_change=(70, 110, -3.5), length_m=150),
+               Scene(beam=(55.0, 55.6, -2.5, -3.5, 4.25), lane_change=(70, 110, -3.5), length_m=150)):
+        res, truth, _ = _run(sc)
+        for ln in _check_against_truth(res, truth).values():
+            assert ln["min_scans"] >= 2
+            assert "thin_minimum" not in ln and "may_be_lower" not in ln
+
+
 def test_chunked_equals_unchunked():
     sc = Scene(lane_change=(70, 110, -3.5), length_m=150)
     a, _, _ = _run(sc)

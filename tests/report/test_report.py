@@ -51,7 +51,7 @@ def test_below_posted_flagged_at_top(make):
     assert "Below posted clearance (1)" in top
     assert "Tunnel entrance APB (structure 1)" in top and "4.381 m" in top and "0.019 m" in top
     # the tunnel (4.537 >= 4.4) is not flagged
-    assert "structure 2" not in top.split("Check the signs")[0]
+    assert "structure 2" not in top.split("Check these structures")[0]
 
 
 def test_no_flag_when_above_posted(make):
@@ -222,17 +222,46 @@ def test_structure_coverage_is_stated(tmp_path):
     res["structures"][0]["coverage"] = {
         "lms111": {"scans": 12, "spacing_m": 0.389, "max_gap_m": 0.617, "points": 4000},
         "lms4000": {"scans": 0, "spacing_m": None, "max_gap_m": None, "points": 0},
-        "lms511": {"scans": 1, "spacing_m": None, "max_gap_m": None, "points": 90}}
+        "lms4001": {"scans": 17, "spacing_m": 0.034, "max_gap_m": 0.035, "points": 0},
+        "lms511": {"scans": 1, "spacing_m": None, "max_gap_m": None, "points": 90, "spacing_near_m": 0.311}}
     (out / "results.json").write_text(json.dumps(res))
     write_report(out, ReportOptions(pdf=False, render_3d=False))
     html = (out / "report.html").read_text(encoding="utf-8")
     first = html[html.index('id="structure-1"'):]
     first = first[:first.index("</section>")]
-    assert "Scans along the structure: lms111 every 0.39 m (largest gap 0.62 m); lms511 one scan." in first
+    assert "Scans along the structure: lms111 every 0.39 m (largest gap 0.62 m); lms4001 no return from it; lms511 one scan (0.31 m apart here)." in first
     assert "lms4000 every" not in first            # it did not see the structure
     if len(res["structures"]) > 1:                  # no coverage given: no line
         second = html[html.index(f'id="structure-{res["structures"][1]["id"]}"'):]
         assert "Scans along the structure" not in second[:second.index("</section>")]
+
+
+def test_a_lane_that_may_be_lower_is_a_caution(tmp_path):
+    # results.json may_be_lower: another lane's minimum rests on a thin part
+    # hanging lower than this lane's minimum, which may have fallen between
+    # its scans: a caution at the top naming both lanes, and the lane's row
+    out = make_output(tmp_path, with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    tun = res["structures"][1]
+    tun["lanes"][0].update(thin_minimum=True, min_scans=1)
+    tun["lanes"][1]["may_be_lower"] = {"lane": 1, "by_m": 0.412}
+    tun["coverage"] = {"lms111": {"scans": 3, "spacing_m": 0.246, "max_gap_m": 0.25, "points": 900}}
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    top = _alerts(html)
+    assert "Lane 2 may be lower than measured. The minimum of lane 1 rests on a part thin along the road" in top
+    assert "hangs 0.412 m lower than its minimum" in top and "lms111 every 0.25 m" in top
+    table = html[html.index('id="structure-table"'):]
+    table = table[:table.index("</table>")]
+    assert table.count("may be lower") == 1
+    sec = html[html.index('id="structure-2"'):]
+    assert "seen by few scans, in lane 1 (1 lms111 scan)" in sec[:sec.index("</section>")]
+    # without it, no such caution
+    out2 = make_output(tmp_path / "plain", with_session=False)
+    write_report(out2, ReportOptions(pdf=False, render_3d=False))
+    html2 = (out2 / "report.html").read_text(encoding="utf-8")
+    assert "thin along the road" not in html2 and "may be lower" not in html2
 
 
 def test_posted_value_from_results_json(tmp_path):
