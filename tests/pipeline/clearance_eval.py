@@ -347,6 +347,7 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
                 # and whether the lane said it may be lower (thin parts)
                 row["dense_err"] = fl["clearance_m"] - tl["dense"]["clearance_m"]
                 row["flag"] = "lower" if fl.get("may_be_lower") else ("thin" if fl.get("thin_minimum") else "-")
+                row["lower_by"] = float((fl.get("may_be_lower") or {}).get("by_m", np.nan))
             rows.append(row)
         if fs:
             # lanes reported that the truth does not have (invented lanes)
@@ -378,7 +379,7 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
 def print_table(rows, lane_err=None, out=sys.stdout):  # pragma: no cover
     cols = ("structure", "kind", "found_kind", "lane", "true_scanned", "clearance", "err", "unc", "z",
             "ch_err", "ch_tied_err", "off_err", "sensor", "true_sensor", "start_err", "end_err",
-            "real_err", "dense_err", "flag")
+            "real_err", "dense_err", "flag", "lower_by")
     print(" ".join(f"{c:>11s}" for c in cols), file=out)
     for r in rows:
         vals = []
