@@ -42,7 +42,8 @@ else:
         m = l.get("may_be_lower")
         if m:
             print(f"CHECK: structure {s['id']} lane {l['lane']} may be lower: a thin part seen in lane "
-                  f"{m['lane']} hangs {m['by_m']:.3f} m below its minimum and could have fallen between its scans")
+                  f"{m['lane']} hangs {m['by_m']:.3f} m below its minimum; one like it between the scans "
+                  f"would leave {l['clearance_m'] - m['by_m']:.3f} m")
     for s in res.get("structures", []):
         if s.get("below_posted"):
             print(f"WARNING: structure {s['id']} ({s.get('name', s['kind'])}) measures below its posted clearance")

@@ -369,13 +369,16 @@ def _thin_parts_note(lanes, cov, units) -> str | None:
     by = by[0] if len(by) == 1 else ", ".join(by[:-1]) + " and " + by[-1]
     one = len(low) == 1
     who = _lanes_text([int(x["lane"]) for x in low])
+    at = [units.height(_fnum(ln["clearance_m"]) - _fnum(ln["may_be_lower"]["by_m"])) for ln in low
+          if _fnum(ln.get("clearance_m")) is not None]
+    at = at[0] if len(at) == 1 else ", ".join(at[:-1]) + " and " + at[-1]
     spacing = _coverage(cov, units)
     return (f"{who[0].upper() + who[1:]} may be lower than measured. The minimum of {_lanes_text(refs)} "
             f"rests on a part thin along the road (seen by one or a few scans) that hangs {by} lower than "
             f"{'its minimum' if one else 'their minima'}; such a part over "
             f"{'it' if one else 'them'} could have fallen between scans"
             + (f" ({'; '.join(spacing)})" if spacing else "")
-            + ". Check on site or survey again more slowly.")
+            + f", and at the same height would leave {at}. Check on site or survey again more slowly.")
 
 
 def _png_uri(data: bytes | None) -> str | None:

@@ -1,6 +1,7 @@
 """report.html / report.pdf from a processed folder (fixture output, schema of contract section 2)."""
 
 import json
+import math
 import re
 
 import pytest
@@ -252,6 +253,8 @@ def test_a_lane_that_may_be_lower_is_a_caution(tmp_path):
     top = _alerts(html)
     assert "Lane 2 may be lower than measured. The minimum of lane 1 rests on a part thin along the road" in top
     assert "hangs 0.412 m lower than its minimum" in top and "lms111 every 0.25 m" in top
+    left = math.floor((tun["lanes"][1]["clearance_m"] - 0.412) * 1000 + 1e-6) / 1000
+    assert f"at the same height would leave {left:.3f} m" in top
     table = html[html.index('id="structure-table"'):]
     table = table[:table.index("</table>")]
     assert table.count("may be lower") == 1
