@@ -41,9 +41,9 @@ else:
     for s, l in rows:
         m = l.get("may_be_lower")
         if m:
-            print(f"CHECK: structure {s['id']} lane {l['lane']} may be lower: a thin part seen in lane "
-                  f"{m['lane']} hangs {m['by_m']:.3f} m below its minimum; one like it between the scans "
-                  f"would leave {l['clearance_m'] - m['by_m']:.3f} m")
+            where = "elsewhere across the lane" if m["lane"] == l["lane"] else f"seen in lane {m['lane']}"
+            print(f"CHECK: structure {s['id']} lane {l['lane']} may be lower: a thin part like the one {where}, "
+                  f"between the scans, would leave {l['clearance_m'] - m['by_m']:.3f} m ({m['by_m']:.3f} m less)")
     for s in res.get("structures", []):
         if s.get("below_posted"):
             print(f"WARNING: structure {s['id']} ({s.get('name', s['kind'])}) measures below its posted clearance")

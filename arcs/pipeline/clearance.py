@@ -37,11 +37,13 @@ finds the structures and measures every lane:
 6. thin parts: the scans of the reporting scanner that hit the lane's
    lowest part are counted (``min_scans``); spanning no more than one
    profile-scanner spacing along the road, the part is thin
-   (``thin_minimum``: parts like it can fall between scans).  A lane whose
-   minimum stands higher than another lane's thin lowest part (underside
-   heights, by more than ``thin_margin_m`` and 3 sigma) may hold one that
-   fell between its scans: ``may_be_lower`` {lane, by_m}.  A lane whose
-   thin parts no scan hit at all, in any lane, cannot be told.
+   (``thin_minimum``: parts like it can fall between scans).  A lane
+   where such a part (another lane's, or its own elsewhere across it) at
+   its height over the highest road across the lane would leave less than
+   its clearance, by more than ``thin_margin_m`` and 3 sigma, may hold one
+   that fell between its scans: ``may_be_lower`` {lane, by_m}, the part
+   would leave ``clearance_m - by_m``.  A lane whose thin parts no scan
+   hit at all, in any lane, cannot be told.
 
 A profile scanner mounted with its blind sector toward one side (rolled to
 look over the roof) never sees the road there (:func:`unseen_road_sides`,
@@ -111,9 +113,9 @@ DEFAULTS = dict(
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
     # thin parts: a lane's lowest part seen by scans spanning no more than
     # one profile scan spacing along the road could have fallen between
-    # scans; a lane whose minimum stands higher than such a part of another
-    # lane (underside heights, by more than thin_margin_m and 3 sigma) may
-    # hold one that did
+    # scans; a lane where such a part (another lane's, or its own elsewhere
+    # across it) at its height would leave less, by more than thin_margin_m
+    # and 3 sigma, may hold one that did
     thin_window_m=1.0,        # along (each way) where the lowest part's scans are counted
     thin_band_k=3.0,          # ... points within this many sigma (+1 cm) of the minimum
     thin_margin_m=0.05,
@@ -1520,7 +1522,7 @@ class Analyser:
                         min_offset_m=float(left_v - ov["v"][i]), min_clearance_m=float(clr),
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
                         min_h_m=float(ov["h"][i]), min_underside_h_m=float(clr) + hr_i,
-                        min_scans=scans)
+                        min_scans=scans, min_road_top_h_m=self._road_top(ov["sh"][i], ln, hr_i))
         seen = self._road_seen(ov["sh"][i], ln)
         entry["road_seen"] = seen
         # a boundary of this lane that the profile scanner never saw (it lay
@@ -1560,11 +1562,24 @@ class Analyser:
             out[name] = int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1
         return out
 
+    def _road_top(self, sh, ln, hr_i) -> float:
+        """The highest road across lane ln at the cross-section sh (at
+        least ``hr_i``, the road at its minimum)."""
+        lm = self.lane_model
+        b = lm.bounds[lm.row(np.array([sh]))[0]]
+        if b.size < ln + 1 or not (np.isfinite(b[ln - 1]) and np.isfinite(b[ln])):
+            return hr_i
+        vv = np.linspace(b[ln], b[ln - 1], 15)
+        hr = self.road_at(np.full(vv.size, float(sh)), vv)[0]
+        return float(max(hr_i, np.nanmax(hr, initial=hr_i)))
+
     def _thin_parts(self, lanes, lane_dets) -> None:
         """The thin-part check of a structure's lanes (see DEFAULTS): adds
         ``min_scans`` and ``thin_minimum`` to each lane entry and
-        ``may_be_lower`` {lane, by_m} where another lane's thin lowest part
-        hangs lower than this lane's minimum."""
+        ``may_be_lower`` {lane, by_m} where a thin lowest part (of another
+        lane, or the lane's own) hung at its height over the highest road
+        across the lane would leave less than the lane's clearance by more
+        than the noise: ``clearance_m - by_m``."""
         o = self.o
         spacing = self._spacing
         prof = [spacing[n] for n in self.sensors if self.roles[n] != "detail" and spacing.get(n)]
@@ -1579,15 +1594,16 @@ class Analyser:
             thin = n >= 1 and sp_p is not None and (n * (sp_k or np.inf) <= 1.01 * sp_p or n == 1)
             if thin:
                 le["thin_minimum"] = True
-            info.append((le, thin, ld["min_underside_h_m"]))
-        for le, _thin, h in info:
+            info.append((le, thin, ld["min_underside_h_m"], ld["min_road_top_h_m"]))
+        for le, _thin, _h, top in info:
             worst = None
-            for lt, thin, ht in info:
-                if lt is le or not thin:
+            for lt, thin, ht, _top in info:
+                if not thin:
                     continue
+                by = le["clearance_m"] - (ht - top)
                 margin = max(o["thin_margin_m"], 3.0 * float(np.hypot(le["uncertainty_m"], lt["uncertainty_m"])))
-                if h - ht > margin and (worst is None or h - ht > worst[1]):
-                    worst = (lt["lane"], h - ht)
+                if by > margin and (worst is None or by > worst[1]):
+                    worst = (lt["lane"], by)
             if worst is not None:
                 le["may_be_lower"] = dict(lane=int(worst[0]), by_m=round(float(worst[1]), 3))
 

@@ -350,35 +350,30 @@ def _coverage(cov, units) -> list[str]:
     return out
 
 
-def _lanes_text(nums) -> str:
-    nums = [str(n) for n in nums]
-    return ("lane " if len(nums) == 1 else "lanes ") + (nums[0] if len(nums) == 1 else
-                                                       ", ".join(nums[:-1]) + " and " + nums[-1])
-
-
 def _thin_parts_note(lanes, cov, units) -> str | None:
     """The caution for lanes that may be lower than measured (results.json
-    ``may_be_lower``): another lane's minimum rests on a part thin along the
-    road, seen by one or a few scans, that hangs lower than theirs."""
+    ``may_be_lower``): a lane's minimum rests on a part thin along the road,
+    seen by one or a few scans; a part like it that fell between scans, at
+    its height over the highest road across this lane (another lane's part,
+    or elsewhere across the lane its own), would leave less."""
     low = sorted((ln for ln in lanes if isinstance(ln.get("may_be_lower"), dict)
-                  and _fnum(ln["may_be_lower"].get("by_m")) is not None), key=lambda x: int(x["lane"]))
+                  and _fnum(ln["may_be_lower"].get("by_m")) is not None
+                  and _fnum(ln.get("clearance_m")) is not None), key=lambda x: int(x["lane"]))
     if not low:
         return None
-    refs = sorted({int(ln["may_be_lower"]["lane"]) for ln in low})
-    by = [units.dist(_fnum(ln["may_be_lower"]["by_m"]), 3) for ln in low]
-    by = by[0] if len(by) == 1 else ", ".join(by[:-1]) + " and " + by[-1]
-    one = len(low) == 1
-    who = _lanes_text([int(x["lane"]) for x in low])
-    at = [units.height(_fnum(ln["clearance_m"]) - _fnum(ln["may_be_lower"]["by_m"])) for ln in low
-          if _fnum(ln.get("clearance_m")) is not None]
-    at = at[0] if len(at) == 1 else ", ".join(at[:-1]) + " and " + at[-1]
     spacing = _coverage(cov, units)
-    return (f"{who[0].upper() + who[1:]} may be lower than measured. The minimum of {_lanes_text(refs)} "
-            f"rests on a part thin along the road (seen by one or a few scans) that hangs {by} lower than "
-            f"{'its minimum' if one else 'their minima'}; such a part over "
-            f"{'it' if one else 'them'} could have fallen between scans"
-            + (f" ({'; '.join(spacing)})" if spacing else "")
-            + f", and at the same height would leave {at}. Check on site or survey again more slowly.")
+    out = ["parts thin along the road (seen by one or a few scans) can fall between scans"
+           + (f" ({'; '.join(spacing)})" if spacing else "") + "."]
+    for ln in low:
+        m = ln["may_be_lower"]
+        by = _fnum(m["by_m"])
+        whose = ("its own minimum lies under, elsewhere across the lane" if int(m["lane"]) == int(ln["lane"])
+                 else f"the minimum of lane {int(m['lane'])} lies under, over this lane")
+        out.append(f"Lane {ln['lane']} may be lower than measured: a part like the one {whose} at the same "
+                   f"height, would leave {units.height(_fnum(ln['clearance_m']) - by)} "
+                   f"({units.dist(by, 3)} less).")
+    out.append("Check on site or survey again more slowly.")
+    return " ".join(out)
 
 
 def _png_uri(data: bytes | None) -> str | None:

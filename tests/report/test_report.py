@@ -251,13 +251,21 @@ def test_a_lane_that_may_be_lower_is_a_caution(tmp_path):
     write_report(out, ReportOptions(pdf=False, render_3d=False))
     html = (out / "report.html").read_text(encoding="utf-8")
     top = _alerts(html)
-    assert "Lane 2 may be lower than measured. The minimum of lane 1 rests on a part thin along the road" in top
-    assert "hangs 0.412 m lower than its minimum" in top and "lms111 every 0.25 m" in top
+    assert "parts thin along the road (seen by one or a few scans) can fall between scans (lms111 every 0.25 m" in top
     left = math.floor((tun["lanes"][1]["clearance_m"] - 0.412) * 1000 + 1e-6) / 1000
-    assert f"at the same height would leave {left:.3f} m" in top
+    assert ("Lane 2 may be lower than measured: a part like the one the minimum of lane 1 lies under, over "
+            f"this lane at the same height, would leave {left:.3f} m (0.412 m less).") in top
+    # its own thin part, elsewhere across the lane
+    tun["lanes"][0]["may_be_lower"] = {"lane": 1, "by_m": 0.061}
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    left1 = math.floor((tun["lanes"][0]["clearance_m"] - 0.061) * 1000 + 1e-6) / 1000
+    assert ("Lane 1 may be lower than measured: a part like the one its own minimum lies under, elsewhere "
+            f"across the lane at the same height, would leave {left1:.3f} m (0.061 m less).") in _alerts(html)
     table = html[html.index('id="structure-table"'):]
     table = table[:table.index("</table>")]
-    assert table.count("may be lower") == 1
+    assert table.count("may be lower") == 2
     sec = html[html.index('id="structure-2"'):]
     assert "seen by few scans, in lane 1 (1 lms111 scan)" in sec[:sec.index("</section>")]
     # without it, no such caution
