@@ -169,7 +169,7 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
                         "sensor": lane["sensor"],
                         "posted_clearance_m": s.get("posted_clearance_m", ""),
                         "below_posted": bool(s.get("below_posted", False)),
-                        # a thin part seen in another lane hangs this much lower
+                        # a thin part like one seen would leave this much less (may_be_lower)
                         "may_be_lower_by_m": (lane.get("may_be_lower") or {}).get("by_m", ""),
                     })
             info["min_clearance_m"] = min(mins) if mins else None

@@ -38,12 +38,13 @@ finds the structures and measures every lane:
    lowest part are counted (``min_scans``); spanning no more than one
    profile-scanner spacing along the road, the part is thin
    (``thin_minimum``: parts like it can fall between scans).  A lane
-   where such a part (another lane's, or its own elsewhere across it) at
-   its height over the highest road across the lane would leave less than
-   its clearance, by more than ``thin_margin_m`` and 3 sigma, may hold one
-   that fell between its scans: ``may_be_lower`` {lane, by_m}, the part
-   would leave ``clearance_m - by_m``.  A lane whose thin parts no scan
-   hit at all, in any lane, cannot be told.
+   where such a part (another lane's, or its own elsewhere across it if it
+   is narrow across too: one of a row of hanging poles) at its height over
+   the highest road across the lane would leave less than its clearance,
+   by more than ``thin_margin_m`` and 3 sigma, may hold one that fell
+   between its scans: ``may_be_lower`` {lane, by_m}, the part would leave
+   ``clearance_m - by_m``.  A lane whose thin parts no scan hit at all, in
+   any lane, cannot be told.
 
 A profile scanner mounted with its blind sector toward one side (rolled to
 look over the roof) never sees the road there (:func:`unseen_road_sides`,
@@ -119,6 +120,8 @@ DEFAULTS = dict(
     thin_window_m=1.0,        # along (each way) where the lowest part's scans are counted
     thin_band_k=3.0,          # ... points within this many sigma (+1 cm) of the minimum
     thin_margin_m=0.05,
+    thin_narrow_m=0.3,        # a thin part this narrow across (a hanging pole) comes in rows:
+                              # one like it may hang elsewhere across its own lane
     posted_match_m=150.0,
     # a side of the road the profile scanner's mounting cannot see (its blind
     # sector covers it): overhead points this far across on that side still
@@ -1522,7 +1525,9 @@ class Analyser:
                         min_offset_m=float(left_v - ov["v"][i]), min_clearance_m=float(clr),
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
                         min_h_m=float(ov["h"][i]), min_underside_h_m=float(clr) + hr_i,
-                        min_scans=scans, min_road_top_h_m=self._road_top(ov["sh"][i], ln, hr_i))
+                        min_scans={k: n for k, (n, _w) in scans.items()},
+                        min_width_m={k: w for k, (_n, w) in scans.items()},
+                        min_road_top_h_m=self._road_top(ov["sh"][i], ln, hr_i))
         seen = self._road_seen(ov["sh"][i], ln)
         entry["road_seen"] = seen
         # a boundary of this lane that the profile scanner never saw (it lay
@@ -1534,10 +1539,11 @@ class Analyser:
         return entry, lane_det, seen
 
     def _lowest_scans(self, ln, ov, groups, i, clr, hr_i) -> dict:
-        """Per sensor, how many of its scans hit lane ln's lowest part: its
-        points near the minimum (within thin_window_m along) whose clearance
-        is within thin_band_k sigma (+1 cm) of the lane's, counted as runs
-        along the road more than half a scan spacing apart.
+        """Per sensor, how many of its scans hit lane ln's lowest part and
+        how wide across the lane it is there, (n, width_m): its points near
+        the minimum (within thin_window_m along) whose clearance is within
+        thin_band_k sigma (+1 cm) of the lane's, counted as runs along the
+        road more than half a scan spacing apart.
 
         The points' clearance is their height above their own scan's road
         profile (``hq``), shifted by that profile's offset from the fitted
@@ -1559,7 +1565,9 @@ class Analyser:
                 continue
             sp = self._spacing.get(name) or 0.0
             runs = np.sort(sh[low])
-            out[name] = int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1
+            v = ov["v"][idx[low]]
+            out[name] = (int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1,
+                         float(np.max(v) - np.min(v)))
         return out
 
     def _road_top(self, sh, ln, hr_i) -> float:
@@ -1587,18 +1595,20 @@ class Analyser:
         info = []
         for le, ld in zip(lanes, lane_dets, strict=True):
             name = le["sensor"]
-            n = int(ld["min_scans"].get(name, 0))
+            n, width = int(ld["min_scans"].get(name, 0)), ld["min_width_m"].get(name, np.inf)
             le["min_scans"] = n
             sp_k = spacing.get(name)
             # seen over no more than one profile scan spacing along the road
-            thin = n >= 1 and sp_p is not None and (n * (sp_k or np.inf) <= 1.01 * sp_p or n == 1)
+            thin = sp_p is not None and (n == 1 or (n > 1 and sp_k is not None and n * sp_k <= 1.01 * sp_p))
             if thin:
                 le["thin_minimum"] = True
-            info.append((le, thin, ld["min_underside_h_m"], ld["min_road_top_h_m"]))
-        for le, _thin, _h, top in info:
+            info.append((le, thin, ld["min_underside_h_m"], ld["min_road_top_h_m"], width <= o["thin_narrow_m"]))
+        for le, _thin, _h, top, _narrow in info:
             worst = None
-            for lt, thin, ht, _top in info:
-                if not thin:
+            for lt, thin, ht, _top, narrow in info:
+                # another lane's thin part; the lane's own only if narrow
+                # (one of a row), not a sign panel's edge across the lane
+                if not thin or (lt is le and not narrow):
                     continue
                 by = le["clearance_m"] - (ht - top)
                 margin = max(o["thin_margin_m"], 3.0 * float(np.hypot(le["uncertainty_m"], lt["uncertainty_m"])))

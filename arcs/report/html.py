@@ -456,7 +456,6 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                 "signed": rule.label(sg),
                 "below": posted_m is not None and c is not None and c < posted_m,
                 "lowest": c is not None and c == min_m,
-                "thin": ln.get("thin_minimum") is True,
                 "may_be_lower": _fnum((ln.get("may_be_lower") or {}).get("by_m")),
             }
             lane_rows.append(lrow)

@@ -146,16 +146,22 @@ def test_a_lane_higher_than_a_thin_part_elsewhere_may_be_lower(pole, thin_lane, 
     assert 0.17 < other["may_be_lower"]["by_m"] < 0.27
 
 
-def test_a_thin_part_over_the_low_side_of_a_lane_may_be_lower_elsewhere_across_it():
+@pytest.mark.parametrize("y0, y1, own", [(-0.9, -1.0, True), (-0.6, -1.2, False)])
+def test_a_thin_pole_over_the_low_side_of_a_lane_may_be_lower_elsewhere_across_it(y0, y1, own):
     # a pole 0.1 m across over the left of lane 2, where the road is 6 cm
     # lower than at its right edge (crossfall): lane 2's minimum rests on it;
-    # a pole like it at the same height further right would leave 6 cm less
-    sc = Scene(poles=((55.5, 55.7, -0.9, -1.0, 4.38),), lane_change=(70, 110, -3.5), length_m=150, seed=0)
+    # a pole like it (one of a row) at the same height further right would
+    # leave 6 cm less.  A plate 0.6 m across is not one of a row: no such
+    # warning from its own part (lane 1, under the deck, still gets one)
+    sc = Scene(poles=((55.5, 55.7, y0, y1, 4.38),), lane_change=(70, 110, -3.5), length_m=150, seed=0)
     res, truth, _ = _run(sc)
     got = _check_against_truth(res, truth)
     assert got[2].get("thin_minimum") is True
-    assert got[2]["may_be_lower"]["lane"] == 2
-    assert 0.05 < got[2]["may_be_lower"]["by_m"] < 0.07          # 0.02 x (4.0 - 0.95) m
+    if own:
+        assert got[2]["may_be_lower"]["lane"] == 2
+        assert 0.05 < got[2]["may_be_lower"]["by_m"] < 0.07          # 0.02 x (4.0 - 0.95) m
+    else:
+        assert "may_be_lower" not in got[2]
     assert got[1]["may_be_lower"]["lane"] == 2
 
 
