@@ -60,7 +60,8 @@ __all__ = ["MatScans", "read_mat_recording", "to_scanset", "read_mat_scanset", "
 log = logging.getLogger(__name__)
 
 CLEARANCE_COLUMNS = ("structure", "lane", "start_chainage_m", "end_chainage_m", "clearance_m",
-                     "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m")
+                     "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m",
+                     "may_be_lower_by_m")
 _SCAN_FIELDS = ("t_s", "angle_deg", "range_m")
 
 
@@ -374,7 +375,8 @@ def _results_vars(res: dict, used: set) -> dict:
             lanes.append({k: (v if v is not None else np.nan) for k, v in ln.items()})
             rows.append([float(s["id"]), float(ln["lane"]), s["start_chainage_m"], s["end_chainage_m"],
                          ln["clearance_m"], ln.get("uncertainty_m", np.nan), ln.get("chainage_m", np.nan),
-                         ln.get("from_start_m", np.nan), ln.get("offset_from_left_border_m", np.nan)])
+                         ln.get("from_start_m", np.nan), ln.get("offset_from_left_border_m", np.nan),
+                         (ln.get("may_be_lower") or {}).get("by_m", np.nan)])
         st = {k: v for k, v in s.items() if k != "lanes" and v is not None and not isinstance(v, (dict, list))}
         st["lanes"] = np.array(lanes, dtype=object)
         structs.append(st)

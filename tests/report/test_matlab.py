@@ -1,5 +1,7 @@
 """MATLAB .mat: the recording reader (documented variable names) and arcs export-mat."""
 
+import json
+
 import numpy as np
 import pytest
 import scipy.io
@@ -76,6 +78,9 @@ def test_read_not_a_mat(tmp_path):
 
 def test_export_results(tmp_path):
     out = make_output(tmp_path / "f", with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    res["structures"][1]["lanes"][1]["may_be_lower"] = {"lane": 1, "by_m": 0.22}
+    (out / "results.json").write_text(json.dumps(res))
     mat = tmp_path / "r.mat"
     export_mat(out, mat)
     m = scipy.io.loadmat(mat, squeeze_me=True, struct_as_record=False)
@@ -85,6 +90,8 @@ def test_export_results(tmp_path):
     assert cols == list(CLEARANCE_COLUMNS)
     np.testing.assert_allclose(c[:, cols.index("clearance_m")], [4.432, 4.537, 4.551])
     np.testing.assert_allclose(c[:, cols.index("offset_from_left_border_m")], [2.95, 1.81, 6.23])
+    np.testing.assert_allclose(c[:, cols.index("may_be_lower_by_m")], [np.nan, np.nan, 0.22])
+    assert m["results"].structures[1].lanes[1].may_be_lower.by_m == pytest.approx(0.22)
     assert m["results"].session == "2011-08-22_eastern-distributor_run1"
     assert m["results"].structures[1].lanes[1].clearance_m == pytest.approx(4.551)
 
