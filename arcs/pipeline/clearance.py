@@ -112,6 +112,8 @@ DEFAULTS = dict(
     side_max_m=0.3,          # ... up to this high above it
     refit_grow=2.0,          # the minimum's refit neighbourhood, x the fit neighbourhood
     cross_check_miss_m=0.10,  # the other scanner this much higher: it missed the object
+    detail_miss_m=0.04,       # the detail scanner's beams near a profile candidate all this much
+                              # higher (3 profile sigma): it did not see that underside there
     # thin parts: a lane's lowest part seen by scans spanning no more than
     # one profile scan spacing along the road could have fallen between
     # scans; a lane where such a part (another lane's, or its own elsewhere
@@ -1406,7 +1408,7 @@ class Analyser:
         for k, role, pk, ck, along in picks:
             pk_fit = pk[along.near(c_sh, self._reach(role))]
             a, se, nn, rms, tree, thin = self._fit_sensor(k, pk_fit, ck, ov)
-            fits[k] = (pk, tree)
+            fits[k] = (pk, tree, ov["h"][pk_fit])
             good = np.isfinite(a)
             if not good.any():
                 continue
@@ -1414,19 +1416,25 @@ class Analyser:
             results.append((k, role, ck, a, se, nn, thin))
         if not results:
             return None
-        # the detail scanner wins where it sees the underside
+        # the detail scanner wins where it sees the underside; not where its
+        # beams there are all well above the profile scanner's underside (the
+        # edge of its fan crosses a pole's side above the bottom the profile
+        # scanner saw: it missed the object, as in the cross-check)
         det_k = [r[0] for r in results if r[1] == "detail"]
         rows = []
         for k, role, ck, a, se, _nn, thin in results:
             keep = np.ones(ck.size, bool)
             if role != "detail" and det_k:
                 for dk in det_k:
-                    pk, tree = fits[dk]
+                    _pk, tree, d_h = fits[dk]
                     rs = _opt(o, "fit_rad_s", "detail")
                     rv = _opt(o, "fit_rad_v", "detail")
-                    cnt = tree.query_ball_point(np.c_[ov["sh"][ck] / rs, ov["v"][ck] / rv], r=1.0,
-                                                return_length=True)
-                    keep &= cnt < o["min_fit_pts"]
+                    cnt, nb = tree.query_csr(np.c_[ov["sh"][ck] / rs, ov["v"][ck] / rv], 1.0)
+                    low = np.full(ck.size, np.inf)
+                    has = cnt > 0
+                    if has.any():
+                        low[has] = np.minimum.reduceat(d_h[nb], (np.cumsum(cnt) - cnt)[has])
+                    keep &= (cnt < o["min_fit_pts"]) | (low > a + o["detail_miss_m"])
             rows.append((k, role, ck[keep], ck, a, se, thin))
         # road under the candidates, clearances
         best = None
@@ -1453,7 +1461,7 @@ class Analyser:
         # lowest of many few-point fits is the most biased), but not at the
         # bottom of a thin object (the wider window holds its side)
         role = self.roles[name]
-        pk, tree = fits[k]
+        pk, tree, _h = fits[k]
         grow = o["refit_grow"]
         rs, rv = _opt(o, "fit_rad_s", role) * grow, _opt(o, "fit_rad_v", role) * grow
         pn = _near(pk, ov, i, rs, rv, self._trees[("along", k)][1])
@@ -1487,7 +1495,7 @@ class Analyser:
             if k2 == k:
                 others[name2] = float(clr)
                 continue
-            pk, _tree = fits[k2]
+            pk, _tree, _h = fits[k2]
             role2 = self.roles[name2]
             # the other scanner sees the minimum only if its own beams fell
             # on it: points within the winner's (small) neighbourhood.  A thin

@@ -125,6 +125,20 @@ def test_flat_plate_seen_by_one_scan_is_fitted_as_a_surface():
     assert abs(np.mean(errs)) < 0.004, errs
 
 
+@pytest.mark.parametrize("y0", [1.8, 1.85, 1.9])
+def test_a_pole_at_the_edge_of_the_detail_fan_is_measured_by_the_profile_scanner(y0):
+    # a pole 0.1 m across over lane 1, where the edge of the detail
+    # scanner's fan crosses its side 6-25 cm above its bottom: the detail
+    # scanner has points there, but not the bottom the profile scan hit.  It
+    # must not win there (it did: 56-168 mm high)
+    sc = Scene(poles=((55.4, 55.75, y0 + 0.1, y0, 4.38),), lane_change=(70, 110, -3.5), length_m=150, seed=0)
+    res, truth, _ = _run(sc)
+    got = _check_against_truth(res, truth)[1]
+    assert truth["lanes"][0]["sensor"] == "lms111" and 55.35 < truth["lanes"][0]["x"] < 55.8
+    assert got["sensor"] == "lms111"
+    assert got["cross_check"]["lms4000"] - got["clearance_m"] > 0.05
+
+
 @pytest.mark.parametrize("pole, thin_lane, sensor", [
     ((55.5, 55.6, -1.0, -3.8, 4.38), 2, "lms111"),     # a sign plate over lane 2: one profile scan
     ((55.5, 55.6, 0.9, 1.0, 4.38), 1, "lms4000"),      # a pole over lane 1: a few detail scans
