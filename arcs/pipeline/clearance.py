@@ -26,7 +26,10 @@ finds the structures and measures every lane:
    contact points from the trajectory in the profile scanner's blind
    sector), evaluated on the same plumb line;
 4. the lane clearance is the smallest fitted clearance; the detail scanner
-   is used wherever it sees the underside, the profile scanner elsewhere;
+   is used wherever it sees the underside, the profile scanner elsewhere
+   (and where the detail scanner's beams there all lie more than
+   ``detail_miss_m`` above the profile scanner's underside: the edge of its
+   fan crossed an object's side above the bottom the profile scan hit);
    the winner is refitted over a wider neighbourhood (the lowest of many
    fits is itself biased low by its own noise);
 5. uncertainty (1 sigma): fit standard error (with the points' spread where
