@@ -89,6 +89,7 @@ log = logging.getLogger(__name__)
 DEFAULTS = dict(
     h_min_m=2.5,            # overhead points start this high above the road
     h_max_m=8.0,            # clearance search height
+    floor_margin_m=0.05,    # a lane minimum this close above h_min_m: at_search_floor
     road_margin_m=0.5,      # overhead points this far outside the seen road still count
     track_m=1.6,            # wheel track (contact points at +-track/2)
     rvr=0.5,                # Eq. 10 threshold
@@ -1371,6 +1372,11 @@ class Analyser:
             road_seen[str(ln)] = seen
         entry["road_seen"] = road_seen
         self._thin_parts(entry["lanes"], det["lanes"])
+        for le in entry["lanes"]:
+            # a minimum at the floor of the search height is no underside: a
+            # wall or a vehicle beside the lane, or a lane boundary metres off
+            if le["clearance_m"] < self.o["h_min_m"] + self.o["floor_margin_m"]:
+                le["at_search_floor"] = True
         if self.unseen_sides:
             # the profile scanner could not see the road on this side: lanes
             # beyond the vehicle's own there were not surveyed

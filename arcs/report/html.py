@@ -438,6 +438,13 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
             cautions.append(f"{name} (structure {sid}): the profile scanner's mounting does not see the road "
                             f"on {where} of the vehicle; lanes beyond the one driven on that side were not "
                             f"surveyed and are not reported")
+        floor = [int(ln["lane"]) for ln in lanes if ln.get("at_search_floor") is True]
+        if floor:
+            cautions.append(f"{name} (structure {sid}): the minimum of lane{'s' if len(floor) > 1 else ''} "
+                            f"{', '.join(map(str, floor))} lies at the bottom of the clearance search height: "
+                            f"a wall or a vehicle beside the lane, or a lane boundary far off, not the "
+                            f"structure's underside. Check the lane boundaries before using "
+                            f"{'them' if len(floor) > 1 else 'it'}")
         thin_note = _thin_parts_note(lanes, s.get("coverage"), units)
         if thin_note:
             cautions.append(f"{name} (structure {sid}): {thin_note}")

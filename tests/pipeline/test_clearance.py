@@ -179,6 +179,21 @@ def test_a_thin_pole_over_the_low_side_of_a_lane_may_be_lower_elsewhere_across_i
     assert got[1]["may_be_lower"]["lane"] == 2
 
 
+def test_a_minimum_at_the_floor_of_the_search_height_is_flagged():
+    # the deck 4.59 m over lane 1 and 4.48 m over lane 2 (tilted); with the
+    # search starting at 4.45 m, lane 2's minimum lies at its floor: what a
+    # wall beside a lane placed metres off gives.  Lane 1's does not
+    sc = Scene(lane_change=(70, 110, -3.5), length_m=150)
+    clouds, traj, truth = synthetic_survey(sc)
+    an = Analyser(fake_session(), traj, {"h_min_m": 4.45})
+    an.add_chunk(clouds)
+    got = {ln["lane"]: ln for ln in an.finish().structures[0]["lanes"]}
+    assert got[2]["clearance_m"] < 4.50 and got[2].get("at_search_floor") is True
+    assert got[1]["clearance_m"] > 4.55 and "at_search_floor" not in got[1]
+    res, _, _ = _run(sc)                      # the default floor, 2.5 m: nothing
+    assert not any("at_search_floor" in ln for ln in res.structures[0]["lanes"])
+
+
 def test_no_thin_part_no_warning():
     # a deck alone, and a girder 0.6 m wide across lane 2 (two profile scans
     # or more): no lane rests on a thin part, none may be lower

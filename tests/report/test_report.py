@@ -268,11 +268,18 @@ def test_a_lane_that_may_be_lower_is_a_caution(tmp_path):
     assert table.count("may be lower") == 2
     sec = html[html.index('id="structure-2"'):]
     assert "seen by few scans, in lane 1 (1 lms111 scan)" in sec[:sec.index("</section>")]
+    # a minimum at the floor of the search height
+    tun["lanes"][0]["at_search_floor"] = True
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    assert "the minimum of lane 1 lies at the bottom of the clearance search height" in \
+        _alerts((out / "report.html").read_text(encoding="utf-8"))
     # without it, no such caution
     out2 = make_output(tmp_path / "plain", with_session=False)
     write_report(out2, ReportOptions(pdf=False, render_3d=False))
     html2 = (out2 / "report.html").read_text(encoding="utf-8")
     assert "thin along the road" not in html2 and "may be lower" not in html2
+    assert "bottom of the clearance search height" not in html2
 
 
 def test_posted_value_from_results_json(tmp_path):
