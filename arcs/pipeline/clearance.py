@@ -1341,22 +1341,21 @@ class Analyser:
                      end_chainage_m=round(s1, 3), lanes=[])
         det = dict(id=sid, kind=st["kind"], start_chainage_m=s0, end_chainage_m=s1, lanes=[],
                    sensors=list(self.sensors))
+        # each scanner's scans over the structure, and its scan spacing
+        # there and 2 m either side (a barrier 0.4 m deep holds one profile
+        # scan: the thin-part check needs the spacing all the same)
         cover = {}
+        self._spacing = {}
         for k, name in enumerate(self.sensors):
-            m = (sc_sensor == k) & (sc_s >= s0) & (sc_s <= s1)
-            ss = np.sort(sc_s[m])
+            near = np.sort(sc_s[(sc_sensor == k) & (sc_s >= s0 - 2.0) & (sc_s <= s1 + 2.0)])
+            ss = near[(near >= s0) & (near <= s1)]
             d = np.diff(ss)
-            cover[name] = dict(scans=int(m.sum()),
+            cover[name] = dict(scans=int(ss.size),
                                spacing_m=float(np.median(d)) if d.size else None,
                                max_gap_m=float(d.max()) if d.size else None,
                                points=int(groups.sensor(k).size))
-        # each scanner's scan spacing here (over the structure and 2 m
-        # either side: a barrier 0.4 m deep holds one profile scan)
-        self._spacing = {}
-        for k, name in enumerate(self.sensors):
-            ss = np.sort(sc_s[(sc_sensor == k) & (sc_s >= s0 - 2.0) & (sc_s <= s1 + 2.0)])
-            self._spacing[name] = float(np.median(np.diff(ss))) if ss.size > 1 else None
-            if cover[name]["scans"] and self._spacing[name] is not None:
+            self._spacing[name] = float(np.median(np.diff(near))) if near.size > 1 else None
+            if ss.size and self._spacing[name] is not None:
                 cover[name]["spacing_near_m"] = self._spacing[name]
         entry["coverage"] = cover
         road_seen = {}
@@ -1490,7 +1489,7 @@ class Analyser:
                                      0.5 * abs(clr_refit - clr)))
                 clr = clr_refit
         hr_i = float(self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0])
-        scans = self._lowest_scans(ln, ov, groups, i, clr, hr_i)
+        scans, widths = self._lowest_scans(ln, ov, groups, i, clr, hr_i)
         left_v = self._left_v(ov, i)
         entry = dict(lane=int(ln), clearance_m=round(float(clr), 4), uncertainty_m=round(float(unc), 4),
                      chainage_m=round(float(_s_of(ov, i)), 3),
@@ -1542,8 +1541,7 @@ class Analyser:
                         min_offset_m=float(left_v - ov["v"][i]), min_clearance_m=float(clr),
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
                         min_h_m=float(ov["h"][i]), min_underside_h_m=float(clr) + hr_i,
-                        min_scans={k: n for k, (n, _w) in scans.items()},
-                        min_width_m={k: w for k, (_n, w) in scans.items()},
+                        min_scans=scans, min_width_m=widths,
                         min_road_top_h_m=self._road_top(ov["sh"][i], ln, hr_i))
         seen = self._road_seen(ov["sh"][i], ln)
         entry["road_seen"] = seen
@@ -1555,9 +1553,9 @@ class Analyser:
             entry["boundary_inferred"] = True
         return entry, lane_det, seen
 
-    def _lowest_scans(self, ln, ov, groups, i, clr, hr_i) -> dict:
+    def _lowest_scans(self, ln, ov, groups, i, clr, hr_i) -> tuple[dict, dict]:
         """Per sensor, how many of its scans hit lane ln's lowest part and
-        how wide across the lane it is there, (n, width_m): its points near
+        how wide across the lane it is there ({sensor: n}, {sensor: width_m}): its points near
         the minimum (within thin_window_m along) whose clearance is within
         thin_band_k sigma (+1 cm) of the lane's, counted as runs along the
         road more than half a scan spacing apart.
@@ -1568,7 +1566,7 @@ class Analyser:
         o = self.o
         shift = (float(ov["h"][i]) - float(ov["hq"][i])) - hr_i   # quick road - fitted road at i
         sh_i = float(ov["sh"][i])
-        out = {}
+        scans, widths = {}, {}
         for k, name in enumerate(self.sensors):
             if groups.lane_sensor(ln, k).size == 0:
                 continue
@@ -1583,9 +1581,9 @@ class Analyser:
             sp = self._spacing.get(name) or 0.0
             runs = np.sort(sh[low])
             v = ov["v"][idx[low]]
-            out[name] = (int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1,
-                         float(np.max(v) - np.min(v)))
-        return out
+            scans[name] = int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1
+            widths[name] = float(np.max(v) - np.min(v))
+        return scans, widths
 
     def _road_top(self, sh, ln, hr_i) -> float:
         """The highest road across lane ln at the cross-section sh (at

@@ -350,18 +350,18 @@ def _coverage(cov, units) -> list[str]:
     return out
 
 
-def _thin_parts_note(lanes, cov, units) -> str | None:
+def _thin_parts_note(lanes, spacing, units) -> str | None:
     """The caution for lanes that may be lower than measured (results.json
     ``may_be_lower``): a lane's minimum rests on a part thin along the road,
     seen by one or a few scans; a part like it that fell between scans, at
     its height over the highest road across this lane (another lane's part,
-    or elsewhere across the lane its own), would leave less."""
+    or elsewhere across the lane its own), would leave less.  ``spacing``:
+    the structure's coverage lines (:func:`_coverage`)."""
     low = sorted((ln for ln in lanes if isinstance(ln.get("may_be_lower"), dict)
                   and _fnum(ln["may_be_lower"].get("by_m")) is not None
                   and _fnum(ln.get("clearance_m")) is not None), key=lambda x: int(x["lane"]))
     if not low:
         return None
-    spacing = _coverage(cov, units)
     out = ["parts thin along the road (seen by one or a few scans) can fall between scans"
            + (f" ({'; '.join(spacing)})" if spacing else "") + "."]
     for ln in low:
@@ -445,7 +445,8 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                             f"a wall or a vehicle beside the lane, or a lane boundary far off, not the "
                             f"structure's underside. Check the lane boundaries before using "
                             f"{'them' if len(floor) > 1 else 'it'}")
-        thin_note = _thin_parts_note(lanes, s.get("coverage"), units)
+        coverage = _coverage(s.get("coverage"), units)
+        thin_note = _thin_parts_note(lanes, coverage, units)
         if thin_note:
             cautions.append(f"{name} (structure {sid}): {thin_note}")
         lane_rows = []
@@ -477,7 +478,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                "posted_m": posted_m,
                "posted_names": [p.name for p in signs],
                "margin": units.delta(min_m - posted_m) if posted_m is not None and min_m is not None else "",
-               "status": status, "coverage": _coverage(s.get("coverage"), units),
+               "status": status, "coverage": coverage,
                "thin": [f"lane {ln['lane']} ({ln.get('min_scans', 1)} {ln.get('sensor', '')} "
                         f"scan{'s' if int(ln.get('min_scans', 1)) != 1 else ''})"
                         for ln in lanes if ln.get("thin_minimum") is True]}
