@@ -22,6 +22,15 @@ persist while unseen in the profile scanner's blind sector under the
 vehicle and through the gaps of dashed separators (about 9 m); a line the
 scanner should see but does not for ``die_m`` ends.  Lines never seen are
 never invented: with no separator painted the road is one lane.
+
+The causal tracker only associates; the road frame comes from the whole
+drive at once (:func:`_bundle`, least squares over every dense hit with a
+smooth ``d``).  With one line in view a local estimate of ``d`` cannot tell
+the vehicle's drift from the line's, and the lines hidden under the vehicle
+would come back displaced after the next lane change; the joint solution
+carries the frame across each lane change on the lines seen together in
+it.  A line the tracker lost and started again is one line (stage two
+joins the pieces).
 """
 
 from __future__ import annotations
@@ -475,8 +484,8 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 min_hits: int = 6, min_len_m: float = 2.0, lane_w_m: float = 3.5,
                 delta_m: float = 0.6, ext_m: float = 12.0, edge_tol_m: float = 1.0,
                 max_tracks: int = 64, infer_hidden: bool = True, straddle_m: float = 0.8,
-                smooth_m: float = 2.0,
-                straddle_len_m: float = 30.0, unseen: tuple = ()) -> LaneModel:
+                straddle_len_m: float = 30.0, dense_win_m: float = 3.0, dense_frac: float = 0.25,
+                unseen: tuple = ()) -> LaneModel:
     """Track line candidates along the drive and give every cross-section
     its lane boundaries.
 
@@ -491,6 +500,10 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         vehicle's lateral offset and of a line's offset.
     die_m : a visible line unseen this long ends (m).
     min_hits, min_len_m : a track shorter than this is a distractor.
+    dense_win_m, dense_frac : a hit belongs to a line when at least
+        ``dense_frac`` of the cross-sections within +-dense_win_m (and 3)
+        hold a hit of its track (a dash of a separator does; a seam now
+        and then within the gate does not).
     lane_w_m, delta_m : distance selector, Eq. 11.
     ext_m : how far before its first (after its last) detection a line is
         drawn (half the dash period and more).
@@ -514,7 +527,11 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     out, conf, ctrack, dhist = _track(np.asarray(sc_sh, float), vlo, vhi,
                                np.asarray(blind_lo, float), np.asarray(blind_hi, float),
                                c_scan, c_v, gate_m, gain, beta, alpha, die_m, max_tracks)
-    # a track id is reused after a line ends: split into segments of life
+    # a track id is reused after a line ends: split into segments of life.
+    # A track also lives on sparse hits (a seam, a patch edge now and then
+    # within the gate): only dense runs of hits are a line, and a segment
+    # is split where its line was in view for die_m without a dense hit
+    s_mono = np.maximum.accumulate(sc_sh)
     segs = []
     alive = np.isfinite(out)
     for t in range(max_tracks):
@@ -523,16 +540,27 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
             continue
         edges = np.flatnonzero(np.diff(np.r_[0, col.astype(int), 0]))
         hits_t = np.flatnonzero(ctrack == t)
+        vp = out[:, t]
+        with np.errstate(invalid="ignore"):
+            vis_t = (vp >= vlo) & (vp <= vhi) & ~((vp > blind_lo) & (vp < blind_hi))
+        seen_m = np.r_[0.0, np.cumsum(np.where(vis_t[1:], np.diff(s_mono), 0.0))]
         for a, b in zip(edges[::2], edges[1::2], strict=False):
             hk = hits_t[(c_scan[hits_t] >= a) & (c_scan[hits_t] < b)]
-            if hk.size < min_hits or sc_sh[c_scan[hk[-1]]] - sc_sh[c_scan[hk[0]]] < min_len_m:
-                continue
-            segs.append((t, a, b, hk))
-    # the tracker is causal and lags in a lane change; with the whole drive
-    # at hand, solve v_obs = c_line - d(s) for the vehicle's lateral offset
-    # d per cross-section and each line's road-fixed offset (medians, a few
-    # alternations), then smooth d over +-smooth_m
-    d = _bundle(segs, c_scan, c_v, sc_sh, dhist, smooth_m)
+            for piece in _dense_pieces(hk, c_scan, s_mono, seen_m, dense_win_m, dense_frac,
+                                       die_m):
+                if piece.size < min_hits or (s_mono[c_scan[piece[-1]]] - s_mono[c_scan[piece[0]]]
+                                             < min_len_m):
+                    continue
+                # a piece lives from its first dense hit to die_m in view
+                # after its last one (the tracker's own rule)
+                x0, x1 = int(c_scan[piece[0]]), int(c_scan[piece[-1]])
+                b1 = min(b, max(int(np.searchsorted(seen_m, seen_m[x1] + die_m, side="right")), x1 + 1))
+                segs.append((t, x0, b1, piece))
+    # the tracker is causal and lags in a lane change, and with one line in
+    # view its d drifts unobserved; with the whole drive at hand, solve
+    # v_obs = c_line - d(s) for the vehicle's lateral offset d and each
+    # segment's road-fixed offset jointly
+    d = _bundle(segs, c_scan, c_v, sc_sh, dhist)
     lines = []
     for t, a, b, hk in segs:
         xi = c_scan[hk]
@@ -553,8 +581,12 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         i0 = _back_start(sc_sh, vis, a, die_m)
         if i0 < a:
             lo_s = min(lo_s, sc_sh[i0] - ext_m)
-        w0 = min(i0, a)
-        vals = np.where((sc_sh[w0:b] >= lo_s) & (sc_sh[w0:b] <= hi_s), vp[w0:b], np.nan)
+        # drawn ext_m beyond its first and last hits even where the tracker's
+        # life of it ends sooner (a line lost and started again by another
+        # track, which extends it in stage two, leaves no gap between them)
+        w0 = min(i0, a, int(np.searchsorted(s_mono, lo_s, side="left")))
+        w1 = max(b, int(np.searchsorted(s_mono, hi_s, side="right")))
+        vals = np.where((sc_sh[w0:w1] >= lo_s) & (sc_sh[w0:w1] <= hi_s), vp[w0:w1], np.nan)
         # held as its window of cross-sections (NaN outside it): a survey
         # hour has ~10^5 cross-sections and hundreds of line segments
         f = np.flatnonzero(np.isfinite(vals))
@@ -563,25 +595,39 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     dhist = d
     # stage two: distance selector (Eq. 11) against stronger lines
     # (compared where both windows overlap: elsewhere one of them is NaN)
+    # A segment on the same place as a stronger one is the same line (the
+    # tracker lost it and started it again): it extends that line
     lines.sort(key=lambda x: -x[0])
     acc = []
     for hits, w0, vals in lines:
-        good = True
-        for _, u0, other in acc:
-            lo, hi = max(w0, u0), min(w0 + vals.size, u0 + other.size)
-            if hi - lo < 3:
+        good, same = True, None
+        for q, (_, u0, other) in enumerate(acc):
+            sep = _overlap_sep(w0, vals, u0, other)
+            if sep is None:
                 continue
-            x, y = vals[lo - w0:hi - w0], other[lo - u0:hi - u0]
-            both = np.isfinite(x) & np.isfinite(y)
-            if both.sum() < 3:
+            if sep <= gate_m:
+                same = q if same is None else same
                 continue
-            sep = np.median(np.abs(x[both] - y[both]))
             nn = max(round(sep / lane_w_m), 1)
             if abs(sep - nn * lane_w_m) > delta_m and sep < lane_w_m * 4:
                 good = False
                 break
-        if good:
+        if not good:
+            continue
+        if same is None:
             acc.append((hits, w0, vals))
+            continue
+        # the extended line may now reach another piece of itself
+        line = _merge_line(acc.pop(same), (hits, w0, vals))
+        q = 0
+        while q < len(acc):
+            sep = _overlap_sep(line[1], line[2], acc[q][1], acc[q][2])
+            if sep is not None and sep <= gate_m:
+                line = _merge_line(line, acc.pop(q))
+                q = 0
+                continue
+            q += 1
+        acc.append(line)
     L = max(len(acc), 1)
     M = np.full((n, L), np.nan)
     for k, (_, w0, vals) in enumerate(acc):
@@ -728,45 +774,137 @@ def _longest_run(s, m):
     return float(np.max(s[e] - s[a]))
 
 
-def _bundle(segs, c_scan, c_v, sc_sh, d0, half_m, iters: int = 4):
+def _overlap_sep(w0, vals, u0, other):
+    """Median distance of two lines (windows of cross-sections starting at
+    ``w0`` and ``u0``, NaN where absent) where both are drawn; None where
+    they share fewer than 3 cross-sections."""
+    lo, hi = max(w0, u0), min(w0 + vals.size, u0 + other.size)
+    if hi - lo < 3:
+        return None
+    x, y = vals[lo - w0:hi - w0], other[lo - u0:hi - u0]
+    both = np.isfinite(x) & np.isfinite(y)
+    if both.sum() < 3:
+        return None
+    return float(np.median(np.abs(x[both] - y[both])))
+
+
+def _merge_line(a, b):
+    """One line from two pieces of it (hits, window start, values): the
+    union of their windows, ``a``'s values where it has them."""
+    (ha, ua, va), (hb, ub, vb) = a, b
+    lo, hi = min(ua, ub), max(ua + va.size, ub + vb.size)
+    out = np.full(hi - lo, np.nan)
+    out[ub - lo:ub - lo + vb.size] = vb
+    keep = np.isfinite(va)
+    out[ua - lo:ua - lo + va.size][keep] = va[keep]
+    return (ha + hb, lo, out)
+
+
+def _dense_pieces(hk, c_scan, s, seen_m, win_m, frac, die_m):
+    """The hits ``hk`` of one track's life that belong to a line, in pieces.
+
+    A hit is dense when the track holds at least ``frac`` of the
+    cross-sections within +-win_m of it (and at least 3 hits); sparse hits
+    are dropped.  Consecutive dense hits further apart than ``die_m`` of
+    chainage in view (``seen_m``: cumulative chainage over which the track
+    was in view) start a new piece.  Returns ``[hk]`` itself when every hit
+    is dense and none is split off.
+    """
+    if hk.size == 0:
+        return []
+    x = c_scan[hk]
+    sh = s[x]
+    n_h = np.searchsorted(sh, sh + win_m, side="right") - np.searchsorted(sh, sh - win_m, side="left")
+    n_x = np.searchsorted(s, sh + win_m, side="right") - np.searchsorted(s, sh - win_m, side="left")
+    hd = hk[(n_h >= 3) & (n_h >= frac * n_x)]
+    if hd.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(seen_m[c_scan[hd]]) > die_m) + 1
+    return np.split(hd, cut)
+
+
+def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: float = 0.02,
+            sigma_acc: float = 0.01, iters: int = 6):
     """Vehicle lateral offset d per cross-section from all line hits.
 
-    ``v = c_line - d``: alternate medians c_line = med(v + d) per line and
-    d = med(c_line - v) per cross-section; cross-sections without hits get
-    d interpolated along chainage; finally a centred running mean.
+    Every hit of segment ``j`` at cross-section ``i`` says
+    ``v = c_j - d(s_i)``: one line offset ``c_j`` across the road per segment
+    of a track, one lateral offset ``d`` of the vehicle per metre of
+    chainage (knots ``knot_m`` apart, linear between them).  Solved jointly
+    by least squares with a smoothness prior on ``d`` (its second
+    derivative along the road, ``sigma_acc`` per metre squared: a lane
+    change takes tens of metres) and a weak pull towards the tracker's
+    ``d0`` (it only fixes the common constant of ``c`` and ``d``, which
+    the lines cannot).  The whole drive is one system: two lines seen
+    together during a lane change tie the road frame before it to the one
+    after it, however long the vehicle then drives with one line in view
+    (a local estimate would let ``d`` drift there, and a line hidden under
+    the vehicle would come back displaced).  Reweighted (Huber, then Tukey)
+    so that a wrong association does not pull it.
+
+    The system is eliminated onto the segments' offsets: ``d`` given ``c``
+    is a banded solve; the Schur complement on ``c`` is one dense
+    (segments x segments) matrix.
     """
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+    from scipy.sparse import csc_matrix
+
     if not segs:
         return d0
     hk = np.concatenate([h for *_, h in segs])
     gid = np.concatenate([np.full(h.size, k) for k, (*_, h) in enumerate(segs)])
+    J = len(segs)
     xi = c_scan[hk]
-    v = c_v[hk]
-    d = d0.copy()
+    v = c_v[hk].astype(float)
     s = np.maximum.accumulate(np.asarray(sc_sh, float))
-    for _ in range(iters):
-        _, c = group_median(v + d[xi], gid)      # gid are 0 .. len(segs) - 1, all present
-        have, r = group_median(c[gid] - v, xi)
-        d = np.interp(s, s[have], r)
-    return _smooth_along(s, d, half_m)
-
-
-def _smooth_along(sc_sh, vals, half_m):
-    """Centred running mean of a line's offsets over +-half_m of chainage
-    (the filter is causal; this removes its jitter with no lag)."""
-    if half_m <= 0:
-        return vals
-    s = np.maximum.accumulate(np.asarray(sc_sh, float))
-    ok = np.isfinite(vals)
-    x = np.where(ok, vals, 0.0)
-    cx = np.r_[0.0, np.cumsum(x)]
-    cn = np.r_[0, np.cumsum(ok)]
-    lo = np.searchsorted(s, s - half_m, side="left")
-    hi = np.searchsorted(s, s + half_m, side="right")
-    cnt = cn[hi] - cn[lo]
-    # only inside a stretch where the line is present throughout the window
-    full = cnt == (hi - lo)
-    out = np.where(ok & full & (cnt > 0), (cx[hi] - cx[lo]) / np.maximum(cnt, 1), vals)
-    return out
+    n_k = int(np.floor((s[-1] - s[0]) / knot_m)) + 2
+    u = (s - s[0]) / knot_m
+    kx = np.minimum(np.floor(u).astype(np.int64), n_k - 2)
+    wx = u - kx
+    kh, wh = kx[xi], wx[xi]
+    s_knot = s[0] + knot_m * np.arange(n_k)
+    d0k = np.interp(s_knot, s, d0)
+    # the prior's banded part: second differences, and the pull to d0
+    lam = 1.0 / (sigma_acc * knot_m ** 2) ** 2
+    eps = 1.0 / 10.0 ** 2
+    prior = np.zeros((3, n_k))
+    if n_k >= 3:
+        r = np.arange(1, n_k - 1)
+        for a, ca in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+            for b, cb in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+                if a - b in (0, 1, 2):
+                    np.add.at(prior[a - b], r + b, lam * ca * cb)
+    prior[0] += eps
+    ww = np.full(v.size, 1.0 / sigma_v_m ** 2)
+    c = np.asarray(group_median(v + d0[xi], gid)[1])
+    c_pri = c.copy()
+    for it in range(iters):
+        ab = prior.copy()
+        ab[0] += np.bincount(kh, ww * (1 - wh) ** 2, n_k) + np.bincount(kh + 1, ww * wh ** 2, n_k)
+        ab[1] += np.bincount(kh, ww * wh * (1 - wh), n_k)
+        rhs = eps * d0k - np.bincount(kh, ww * (1 - wh) * v, n_k) - np.bincount(kh + 1, ww * wh * v, n_k)
+        B = csc_matrix((np.r_[ww * (1 - wh), ww * wh], (np.r_[kh, kh + 1], np.r_[gid, gid])),
+                       shape=(n_k, J))
+        C = np.bincount(gid, ww, J) + eps
+        b_c = np.bincount(gid, ww * v, J) + eps * c_pri
+        fac = cholesky_banded(ab, lower=True)
+        S = np.diag(C)
+        for j0 in range(0, J, 64):
+            Bj = B[:, j0:j0 + 64].toarray()
+            S[:, j0:j0 + 64] -= B.T @ cho_solve_banded((fac, True), Bj)
+        y = cho_solve_banded((fac, True), rhs)
+        c = np.linalg.solve(S, b_c + B.T @ y)
+        dk = cho_solve_banded((fac, True), rhs + B @ c)
+        d_h = (1 - wh) * dk[kh] + wh * dk[kh + 1]
+        res = v - c[gid] + d_h
+        scale = max(1.4826 * float(np.median(np.abs(res))), 0.25 * sigma_v_m)
+        a = np.abs(res) / scale
+        if it < iters // 2:               # Huber (convex): a good start
+            rw = np.minimum(1.0, 1.5 / np.maximum(a, 1e-12))
+        else:                             # Tukey: wrong associations drop out
+            rw = np.clip(1.0 - (a / 4.685) ** 2, 0.0, None) ** 2
+        ww = rw / sigma_v_m ** 2
+    return (1 - wx) * dk[kx] + wx * dk[kx + 1]
 
 
 def _smooth_edges(x, k: int = 25):

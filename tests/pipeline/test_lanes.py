@@ -118,6 +118,57 @@ def test_many_short_lines_keep_the_lane_model_narrow():
     assert np.all(lm.n_lanes[mid] == 1)
 
 
+def _smoothstep_changes(s, changes, start_u):
+    """Lateral place of the vehicle on the road (m right of the left edge)
+    along ``s`` for lane changes [(s0, length, du)] (quintic smoothstep,
+    as the simulator drives them)."""
+    u = np.full(s.shape, start_u)
+    for s0, length, du in changes:
+        x = np.clip((s - s0) / length, 0.0, 1.0)
+        u = u + du * (6 * x ** 5 - 15 * x ** 4 + 10 * x ** 3)
+    return u
+
+
+def test_road_frame_survives_lane_changes_with_one_line_in_view():
+    """A 2-lane road whose scanner sees only one line in either lane (the
+    blind sector under the vehicle hides the lane's own lines), four lane
+    changes, and seams and patches now and then within the tracker's gate
+    (what a real road gives a long drive).  The road frame carried across each lane change by the
+    two edge lines seen together in it must hold for the whole drive: the
+    lines hidden under the vehicle come back where they are, every
+    cross-section has its three boundaries within 0.2 m."""
+    rng = np.random.default_rng(11)
+    sh = np.arange(0.0, 4000.0, 0.28)
+    n = sh.size
+    u_veh = _smoothstep_changes(sh, [(700, 90, 3.5), (1500, 90, -3.5), (2300, 90, 3.5),
+                                     (3100, 90, -3.5)], 1.75)
+    lines_u = np.array([0.0, 3.5, 7.0])               # edges, separator
+    v_all = u_veh[:, None] - lines_u[None, :]         # path frame, left +
+    blind_lo, blind_hi = np.full(n, -2.74), np.full(n, 1.84)
+    vis = (np.abs(v_all) < 18) & ~((v_all > -2.74) & (v_all < 1.84))
+    det = vis & (rng.random(v_all.shape) < 0.9)
+    scans = [np.nonzero(det)[0]]
+    vs = [v_all[det] + rng.normal(0, 0.01, int(det.sum()))]
+    # sparse distractors: in one cross-section in 20 anywhere on the seen
+    # road, in one in 12 a crack between the wheel tracks of lane 2
+    for p, u0, u1 in ((0.05, -7.0, 14.0), (0.08, 5.0, 6.6)):
+        k = rng.random(n) < p
+        scans.append(np.nonzero(k)[0])
+        vs.append(u_veh[k] - rng.uniform(u0, u1, int(k.sum())))
+    v = np.concatenate(vs)
+    keep = ~((v > -2.74) & (v < 1.84))
+    cand = dict(scan=np.concatenate(scans)[keep], v=v[keep])
+    lm = L.track_lines(sh, np.full(n, -18.0), np.full(n, 18.0), blind_lo, blind_hi, cand)
+    offs = lm.offsets()
+    assert np.all(lm.n_lanes == 2)
+    err = np.abs(offs[:, :3] - [0.0, 3.5, 7.0])
+    assert np.max(err) < 0.2, f"boundaries off by up to {np.max(err):.2f} m"
+    # the vehicle's lateral offset follows it across the road: the left
+    # border in the path frame is where the vehicle is from the left edge
+    left = lm.bounds[:, 0]
+    assert np.max(np.abs(left - u_veh)) < 0.1
+
+
 def test_medians_match_pandas():
     """The running and grouped medians the tracker uses give pandas' numbers."""
     import pandas as pd
