@@ -24,12 +24,12 @@ scanner should see but does not for ``die_m`` ends.  Lines never seen are
 never invented: with no separator painted the road is one lane.
 
 The causal tracker only associates; the road frame comes from the whole
-drive at once (:func:`_bundle`, least squares over every dense hit with a
-smooth ``d``).  With one line in view a local estimate of ``d`` cannot tell
-the vehicle's drift from the line's, and the lines hidden under the vehicle
-would come back displaced after the next lane change; the joint solution
-carries the frame across each lane change on the lines seen together in
-it.  A line the tracker lost and started again is one line (stage two
+drive at once (:func:`_bundle`, least squares over the hits of every line
+with a smooth ``d``).  With one line in view a local estimate of ``d``
+cannot tell the vehicle's drift from the line's, and the lines hidden under
+the vehicle would come back displaced after the next lane change; the joint
+solution carries the frame across each lane change on the lines seen
+together in it.  A line the tracker lost and started again is one line (stage two
 joins the pieces).
 """
 
@@ -484,7 +484,8 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 min_hits: int = 6, min_len_m: float = 2.0, lane_w_m: float = 3.5,
                 delta_m: float = 0.6, ext_m: float = 12.0, edge_tol_m: float = 1.0,
                 max_tracks: int = 64, infer_hidden: bool = True, straddle_m: float = 0.8,
-                straddle_len_m: float = 30.0, dense_win_m: float = 3.0, dense_frac: float = 0.25,
+                straddle_len_m: float = 30.0, dense_win_m: float = 6.0, dense_frac: float = 0.05,
+                dense_tol_m: float = 0.05, dense_min: int = 2,
                 unseen: tuple = ()) -> LaneModel:
     """Track line candidates along the drive and give every cross-section
     its lane boundaries.
@@ -500,10 +501,12 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         vehicle's lateral offset and of a line's offset.
     die_m : a visible line unseen this long ends (m).
     min_hits, min_len_m : a track shorter than this is a distractor.
-    dense_win_m, dense_frac : a hit belongs to a line when at least
-        ``dense_frac`` of the cross-sections within +-dense_win_m (and 3)
-        hold a hit of its track (a dash of a separator does; a seam now
-        and then within the gate does not).
+    dense_win_m, dense_frac, dense_tol_m, dense_min : a track is a line
+        between hits that agree across the road to dense_tol_m with hits of
+        the track within +-dense_win_m (at least dense_min of them and
+        dense_frac of the cross-sections there, counting themselves): the
+        dashes of a faded separator do, seams now and then within the gate
+        do not (:func:`_dense_pieces`).
     lane_w_m, delta_m : distance selector, Eq. 11.
     ext_m : how far before its first (after its last) detection a line is
         drawn (half the dash period and more).
@@ -528,9 +531,10 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                                np.asarray(blind_lo, float), np.asarray(blind_hi, float),
                                c_scan, c_v, gate_m, gain, beta, alpha, die_m, max_tracks)
     # a track id is reused after a line ends: split into segments of life.
-    # A track also lives on sparse hits (a seam, a patch edge now and then
-    # within the gate): only dense runs of hits are a line, and a segment
-    # is split where its line was in view for die_m without a dense hit
+    # A track also lives on scattered hits (a seam, a patch edge now and
+    # then within the gate): a line runs between hits that agree with their
+    # neighbours across the road, and a segment is split where its line
+    # was in view for die_m without one
     s_mono = np.maximum.accumulate(sc_sh)
     segs = []
     alive = np.isfinite(out)
@@ -546,12 +550,12 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         seen_m = np.r_[0.0, np.cumsum(np.where(vis_t[1:], np.diff(s_mono), 0.0))]
         for a, b in zip(edges[::2], edges[1::2], strict=False):
             hk = hits_t[(c_scan[hits_t] >= a) & (c_scan[hits_t] < b)]
-            for piece in _dense_pieces(hk, c_scan, s_mono, seen_m, dense_win_m, dense_frac,
-                                       die_m):
+            for piece in _dense_pieces(hk, c_scan, c_v, dhist, s_mono, seen_m, dense_win_m,
+                                       dense_frac, dense_tol_m, dense_min, die_m):
                 if piece.size < min_hits or (s_mono[c_scan[piece[-1]]] - s_mono[c_scan[piece[0]]]
                                              < min_len_m):
                     continue
-                # a piece lives from its first dense hit to die_m in view
+                # a piece lives from its first core hit to die_m in view
                 # after its last one (the tracker's own rule)
                 x0, x1 = int(c_scan[piece[0]]), int(c_scan[piece[-1]])
                 b1 = min(b, max(int(np.searchsorted(seen_m, seen_m[x1] + die_m, side="right")), x1 + 1))
@@ -800,27 +804,51 @@ def _merge_line(a, b):
     return (ha + hb, lo, out)
 
 
-def _dense_pieces(hk, c_scan, s, seen_m, win_m, frac, die_m):
+@njit(cache=True)
+def _consistent_counts(s, o, win_m, tol_m):
+    """Per hit of one track (chainage ``s`` ascending, road-frame offset
+    ``o``): how many of its hits within +-win_m of chainage lie within
+    tol_m of it across the road (itself included)."""
+    n = s.size
+    out = np.ones(n, np.int64)
+    for i in range(n):
+        j = i + 1
+        while j < n and s[j] - s[i] <= win_m:
+            if abs(o[j] - o[i]) <= tol_m:
+                out[i] += 1
+                out[j] += 1
+            j += 1
+    return out
+
+
+def _dense_pieces(hk, c_scan, c_v, d, s, seen_m, win_m, frac, tol_m, min_n, die_m):
     """The hits ``hk`` of one track's life that belong to a line, in pieces.
 
-    A hit is dense when the track holds at least ``frac`` of the
-    cross-sections within +-win_m of it (and at least 3 hits); sparse hits
-    are dropped.  Consecutive dense hits further apart than ``die_m`` of
-    chainage in view (``seen_m``: cumulative chainage over which the track
-    was in view) start a new piece.  Returns ``[hk]`` itself when every hit
-    is dense and none is split off.
+    A track also lives on hits that are not a line: a seam, a patch edge
+    now and then within the gate.  Their offsets across the road scatter
+    over the gate; a line's, faded or dashed, agree to a centimetre or two.
+    A hit is a line's core hit when at least ``min_n`` hits of the track,
+    and at least ``frac`` of the cross-sections, within +-win_m of chainage
+    (itself included) lie within ``tol_m`` of it across the road (road
+    frame: ``v + d`` with the tracker's ``d``).  A piece runs from a core
+    hit to a core hit, with every hit of the track between them;
+    consecutive core hits further apart than ``die_m`` of chainage in view
+    (``seen_m``: cumulative chainage over which the track was in view)
+    start a new piece.
     """
     if hk.size == 0:
         return []
     x = c_scan[hk]
     sh = s[x]
-    n_h = np.searchsorted(sh, sh + win_m, side="right") - np.searchsorted(sh, sh - win_m, side="left")
+    n_c = _consistent_counts(sh, c_v[hk] + d[x], win_m, tol_m)
     n_x = np.searchsorted(s, sh + win_m, side="right") - np.searchsorted(s, sh - win_m, side="left")
-    hd = hk[(n_h >= 3) & (n_h >= frac * n_x)]
-    if hd.size == 0:
+    core = np.flatnonzero((n_c >= min_n) & (n_c >= frac * n_x))
+    if core.size == 0:
         return []
-    cut = np.flatnonzero(np.diff(seen_m[c_scan[hd]]) > die_m) + 1
-    return np.split(hd, cut)
+    cut = np.flatnonzero(np.diff(seen_m[x[core]]) > die_m)
+    starts = core[np.r_[0, cut + 1]]
+    ends = core[np.r_[cut, core.size - 1]]
+    return [hk[i:j + 1] for i, j in zip(starts, ends, strict=True)]
 
 
 def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: float = 0.02,

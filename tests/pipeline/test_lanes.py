@@ -169,6 +169,28 @@ def test_road_frame_survives_lane_changes_with_one_line_in_view():
     assert np.max(np.abs(left - u_veh)) < 0.1
 
 
+@pytest.mark.parametrize("spacing_m", [0.11, 0.28, 0.55])
+def test_a_faded_dashed_separator_stays_a_line_at_any_speed(spacing_m):
+    """Dashes 3 m long every 12 m, the paint found in only 4 cross-sections
+    of 10 (faded), cross-sections 0.11-0.55 m apart (20-100 km/h at 50 Hz):
+    few hits per dash, but they agree across the road to a centimetre, and
+    the separator is a line along the whole drive."""
+    rng = np.random.default_rng(3)
+    sh = np.arange(0.0, 600.0, spacing_m)
+    n = sh.size
+    on = np.mod(sh, 12.0) < 3.0
+    scans, vs = [], []
+    for u_line, dashed in ((0.0, False), (3.5, True), (7.0, False)):
+        det = (rng.random(n) < 0.4) & (on if dashed else True)
+        scans.append(np.nonzero(det)[0])
+        vs.append(5.25 - u_line + rng.normal(0, 0.01, int(det.sum())))
+    lm = L.track_lines(sh, np.full(n, -15.0), np.full(n, 15.0), np.full(n, -1.4), np.full(n, 1.2),
+                       dict(scan=np.concatenate(scans), v=np.concatenate(vs)))
+    assert np.all(lm.n_lanes == 2)
+    assert np.max(np.abs(lm.offsets()[:, :3] - [0.0, 3.5, 7.0])) < 0.05
+    assert not lm.inferred.any()
+
+
 def test_medians_match_pandas():
     """The running and grouped medians the tracker uses give pandas' numbers."""
     import pandas as pd
