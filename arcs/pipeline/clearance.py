@@ -24,7 +24,9 @@ finds the structures and measures every lane:
    is an isolated echo and must be confirmed by its neighbourhood;
 3. the road under it is a local fit of the road points (and of the wheel
    contact points from the trajectory in the profile scanner's blind
-   sector), evaluated on the same plumb line;
+   sector, met with the scanned road at its edges, but not with ground
+   more than ``anchor_beyond_m`` beyond the road's border: a verge, an
+   embankment, a pier's foot), evaluated on the same plumb line;
 4. the lane clearance is the smallest fitted clearance; the detail scanner
    is used wherever it sees the underside, the profile scanner elsewhere
    (and where the detail scanner's beams there all lie more than
@@ -105,6 +107,7 @@ DEFAULTS = dict(
     calib_rad=dict(profile=0.0005, detail=0.0005),  # mounting angle, 1 sigma (x lateral lever)
     road_rad_s=0.8, road_rad_v=0.25,
     road_unseen_per_m=0.01,  # road height sigma per m from the nearest road point or wheel track
+    anchor_beyond_m=0.5,     # scanned road this far beyond the road's border does not anchor the blind sector
     min_fit_pts=3,
     support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours
     support_beams=1.6,       # ... or this many beam spacings at its range (plus 2 sigma), if more
@@ -1186,6 +1189,18 @@ class Analyser:
                                              tree=self._blind_tree(which, pts), k_up=3, k_down=3,
                                              min_n=2)
             ah[:, k], ase[:, k] = hk, sek
+        # scanned road well beyond the road's border (the verge, a kerb, the
+        # foot of a pier) is not the road the vehicle's lane lies on: there
+        # the wheel contacts' line extended serves (the vehicle's lane is
+        # between its wheels and the border)
+        b = self.lane_model.bounds[r]
+        fin = np.isfinite(b)
+        with np.errstate(invalid="ignore"):
+            b_left = np.where(fin.any(axis=1), np.max(np.where(fin, b, -np.inf), axis=1), np.inf)
+            b_right = np.where(fin.any(axis=1), np.min(np.where(fin, b, np.inf), axis=1), -np.inf)
+        beyond = (anchors > b_left[:, None] + o["anchor_beyond_m"]) | (anchors < b_right[:, None] - o["anchor_beyond_m"])
+        beyond[:, 1:3] = False
+        ah[beyond], ase[beyond] = np.nan, np.nan
         # the trajectory's reference point rides with the body (bounce of a
         # few mm) while the scanned road is placed from the same scan as the
         # underside: shift the wheel anchors to meet the scanned road at the

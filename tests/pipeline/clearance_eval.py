@@ -47,6 +47,9 @@ class Scene:
     noise_profile: float = 0.012
     noise_detail: float = 0.003
     rut_depth: float = 0.0
+    # (y, slope): right of y the ground rises by slope per m (a verge, an
+    # embankment, the foot of a pier beside the road)
+    verge: tuple | None = None
     seed: int = 1
     f_profile: float = 50.0
     f_detail: float = 300.0
@@ -58,6 +61,8 @@ def road_z(sc: Scene, x, y):
     if sc.rut_depth:
         for c in (0.8, -0.8):
             z = z - sc.rut_depth * np.exp(-0.5 * ((y - c) / 0.25) ** 2)
+    if sc.verge is not None:
+        z = z + sc.verge[1] * np.maximum(sc.verge[0] - np.asarray(y, float), 0.0)
     return z
 
 

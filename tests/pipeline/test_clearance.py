@@ -56,6 +56,21 @@ def test_deck_two_lanes_matches_truth():
     assert abs(got[1]["cross_check"]["difference_m"]) < 0.015
 
 
+def test_a_rising_verge_beside_the_blind_sector_does_not_lift_the_road_of_the_lane_driven():
+    """The vehicle drives the right lane of two: the road under it is in the
+    blind sector, from its right wheel to the edge line and 1 m beyond.
+    The scanned ground next to the blind sector there is a verge rising
+    10 % (an embankment, a pier's foot): not the road the lane lies on.
+    The lane's road is the wheel contacts' line (met with the scanned road
+    on the left), and its clearance is right."""
+    sc = Scene(lines_y=(5.25, 1.75, -1.75), dashed=(False, True, False), length_m=120, wobble=0.0,
+               deck=(50.0, 62.0, 4.6), verge=(-2.2, 0.10))
+    res, truth, _ = _run(sc)
+    got = _check_against_truth(res, truth)
+    assert got[2]["road_seen"] < 0.5          # the lane driven: its road not scanned
+    assert got[2]["uncertainty_m"] < 0.01
+
+
 def test_low_girder_minimum_found_where_it_is():
     # a girder 0.35 m lower than the deck over part of lane 2
     sc = Scene(beam=(55.0, 55.6, -2.5, -3.5, 4.25), lane_change=(70, 110, -3.5), length_m=150)
