@@ -484,8 +484,8 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 min_hits: int = 6, min_len_m: float = 2.0, lane_w_m: float = 3.5,
                 delta_m: float = 0.6, ext_m: float = 12.0, edge_tol_m: float = 1.0,
                 max_tracks: int = 64, infer_hidden: bool = True, straddle_m: float = 0.8,
-                straddle_len_m: float = 30.0, dense_win_m: float = 6.0, dense_frac: float = 0.05,
-                dense_tol_m: float = 0.05, dense_min: int = 2,
+                straddle_len_m: float = 30.0, core_win_m: float = 6.0, core_frac: float = 0.05,
+                core_tol_m: float = 0.05, core_min: int = 2,
                 unseen: tuple = ()) -> LaneModel:
     """Track line candidates along the drive and give every cross-section
     its lane boundaries.
@@ -501,12 +501,12 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         vehicle's lateral offset and of a line's offset.
     die_m : a visible line unseen this long ends (m).
     min_hits, min_len_m : a track shorter than this is a distractor.
-    dense_win_m, dense_frac, dense_tol_m, dense_min : a track is a line
-        between hits that agree across the road to dense_tol_m with hits of
-        the track within +-dense_win_m (at least dense_min of them and
-        dense_frac of the cross-sections there, counting themselves): the
+    core_win_m, core_frac, core_tol_m, core_min : a track is a line
+        between hits that agree across the road to core_tol_m with hits of
+        the track within +-core_win_m (at least core_min of them and
+        core_frac of the cross-sections there, counting themselves): the
         dashes of a faded separator do, seams now and then within the gate
-        do not (:func:`_dense_pieces`).
+        do not (:func:`_line_pieces`).
     lane_w_m, delta_m : distance selector, Eq. 11.
     ext_m : how far before its first (after its last) detection a line is
         drawn (half the dash period and more).
@@ -550,8 +550,8 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         seen_m = np.r_[0.0, np.cumsum(np.where(vis_t[1:], np.diff(s_mono), 0.0))]
         for a, b in zip(edges[::2], edges[1::2], strict=False):
             hk = hits_t[(c_scan[hits_t] >= a) & (c_scan[hits_t] < b)]
-            for piece in _dense_pieces(hk, c_scan, c_v, dhist, s_mono, seen_m, dense_win_m,
-                                       dense_frac, dense_tol_m, dense_min, die_m):
+            for piece in _line_pieces(hk, c_scan, c_v, dhist, s_mono, seen_m, core_win_m,
+                                       core_frac, core_tol_m, core_min, die_m):
                 if piece.size < min_hits or (s_mono[c_scan[piece[-1]]] - s_mono[c_scan[piece[0]]]
                                              < min_len_m):
                     continue
@@ -821,7 +821,7 @@ def _consistent_counts(s, o, win_m, tol_m):
     return out
 
 
-def _dense_pieces(hk, c_scan, c_v, d, s, seen_m, win_m, frac, tol_m, min_n, die_m):
+def _line_pieces(hk, c_scan, c_v, d, s, seen_m, win_m, frac, tol_m, min_n, die_m):
     """The hits ``hk`` of one track's life that belong to a line, in pieces.
 
     A track also lives on hits that are not a line: a seam, a patch edge
