@@ -133,10 +133,10 @@ def test_road_frame_survives_lane_changes_with_one_line_in_view():
     """A 2-lane road whose scanner sees only one line in either lane (the
     blind sector under the vehicle hides the lane's own lines), four lane
     changes, and seams and patches now and then within the tracker's gate
-    (what a real road gives a long drive).  The road frame carried across each lane change by the
-    two edge lines seen together in it must hold for the whole drive: the
-    lines hidden under the vehicle come back where they are, every
-    cross-section has its three boundaries within 0.2 m."""
+    (what a real road gives a long drive).  The road frame carried across
+    each lane change by the two edge lines seen together in it must hold
+    for the whole drive: the lines hidden under the vehicle come back where
+    they are, every cross-section has its three boundaries within 0.2 m."""
     rng = np.random.default_rng(11)
     sh = np.arange(0.0, 4000.0, 0.28)
     n = sh.size
