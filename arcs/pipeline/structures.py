@@ -4,7 +4,9 @@ A structure is a stretch of chainage with overhead points above the road
 (inside the road borders, between ``h_min_m`` and the clearance search
 height ``h_max_m`` above the road surface).  Occupied chainage bins are
 joined into runs; runs closer than ``merge_gap_m`` are one structure (the
-joints of a bridge deck, light openings in a tunnel roof).  The kind
+joints of a bridge deck, light openings in a tunnel roof).  A bin right at
+either end of a run holding a pair of points is the structure's edge (the
+bottom of a sign panel cut by two beams of one scan), a lone echo is not.  The kind
 follows from the length along the drive and the height:
 
 - ``tunnel``  long (>= ``tunnel_min_m``),
@@ -24,6 +26,7 @@ __all__ = ["find_structures", "find_structures_binned", "Occupancy", "DEFAULTS"]
 DEFAULTS = dict(
     bin_m=0.25,          # chainage bin of the occupancy
     min_pts_bin=3,       # points in a bin to call it occupied (not a stray echo)
+    min_pts_edge=2,      # ... or this many in the bin right at either end of occupied ones
     merge_gap_m=3.0,     # shorter gaps are joints inside one structure
     min_pts=15,          # a structure needs at least this many points
     tunnel_min_m=40.0,
@@ -237,7 +240,11 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
     wb, wc, wcnt, wh = occ.wide_cells()
     out = []
     for a, e in zip(starts, ends, strict=False):      # one iteration per structure
-        m = (bins >= a) & (bins <= e)
+        # a bin right at either end holding a pair of points is the
+        # structure's edge (a sign panel's bottom cut by two beams of one
+        # scan), not a stray echo
+        edge = (((bins == a - 1) | (bins == e + 1)) & (cnt >= o["min_pts_edge"]))
+        m = ((bins >= a) & (bins <= e)) | edge
         n_pts = int(cnt[m].sum())
         if n_pts < o["min_pts"]:
             continue

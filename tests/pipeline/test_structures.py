@@ -26,6 +26,20 @@ def test_structures_found_merged_and_classified():
     assert abs(st[2]["start_chainage_m"] - 600) < 0.1 and abs(st[2]["end_chainage_m"] - 612) < 0.1
 
 
+def test_a_pair_of_points_right_at_the_end_is_the_structures_edge():
+    """A gantry beam at 5.6 m over 800.30-800.60 m and a sign panel in front
+    of it whose bottom one profile scan cut with two beams (at 800.24 m,
+    bin 800.00-800.25 holds only them): the structure starts at the sign,
+    else the lanes are measured without their lowest part.  A single echo
+    there is not the structure's edge, nor is a pair one bin further away."""
+    rng = np.random.default_rng(3)
+    s_b, h_b = _pts(800.30, 800.60, 200, 5.6, rng)
+    for extra, start in (([800.24, 800.24], 800.24), ([800.24], 800.30), ([799.99, 799.99], 800.30)):
+        st = find_structures(np.r_[s_b, extra], np.r_[h_b, np.full(len(extra), 5.31)])
+        assert len(st) == 1
+        assert abs(st[0]["start_chainage_m"] - start) < 0.011, (extra, st[0]["start_chainage_m"])
+
+
 def test_gap_longer_than_merge_gap_splits():
     rng = np.random.default_rng(2)
     a = _pts(0, 10, 800, 5.0, rng)
