@@ -1193,12 +1193,11 @@ class Analyser:
         # foot of a pier) is not the road the vehicle's lane lies on: there
         # the wheel contacts' line extended serves (the vehicle's lane is
         # between its wheels and the border)
-        b = self.lane_model.bounds[r]
-        fin = np.isfinite(b)
-        with np.errstate(invalid="ignore"):
-            b_left = np.where(fin.any(axis=1), np.max(np.where(fin, b, -np.inf), axis=1), np.inf)
-            b_right = np.where(fin.any(axis=1), np.min(np.where(fin, b, np.inf), axis=1), -np.inf)
-        beyond = (anchors > b_left[:, None] + o["anchor_beyond_m"]) | (anchors < b_right[:, None] - o["anchor_beyond_m"])
+        b = self.lane_model.bounds[r]              # left border first, NaN last
+        b_right = b[np.arange(b.shape[0]), np.maximum(np.sum(np.isfinite(b), axis=1) - 1, 0)]
+        with np.errstate(invalid="ignore"):        # no border known (NaN): kept
+            beyond = ((anchors > b[:, :1] + o["anchor_beyond_m"])
+                      | (anchors < b_right[:, None] - o["anchor_beyond_m"]))
         beyond[:, 1:3] = False
         ah[beyond], ase[beyond] = np.nan, np.nan
         # the trajectory's reference point rides with the body (bounce of a

@@ -29,8 +29,8 @@ with a smooth ``d``).  With one line in view a local estimate of ``d``
 cannot tell the vehicle's drift from the line's, and the lines hidden under
 the vehicle would come back displaced after the next lane change; the joint
 solution carries the frame across each lane change on the lines seen
-together in it.  A line the tracker lost and started again is one line (stage two
-joins the pieces).
+together in it.  A line the tracker lost and started again is one line
+(stage two joins the pieces).
 """
 
 from __future__ import annotations
@@ -604,13 +604,10 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     lines.sort(key=lambda x: -x[0])
     acc = []
     for hits, w0, vals in lines:
-        good, same = True, None
-        for q, (_, u0, other) in enumerate(acc):
+        good = True
+        for _, u0, other in acc:
             sep = _overlap_sep(w0, vals, u0, other)
-            if sep is None:
-                continue
-            if sep <= gate_m:
-                same = q if same is None else same
+            if sep is None or sep <= gate_m:       # elsewhere, or the same line
                 continue
             nn = max(round(sep / lane_w_m), 1)
             if abs(sep - nn * lane_w_m) > delta_m and sep < lane_w_m * 4:
@@ -618,17 +615,15 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 break
         if not good:
             continue
-        if same is None:
-            acc.append((hits, w0, vals))
-            continue
-        # the extended line may now reach another piece of itself
-        line = _merge_line(acc.pop(same), (hits, w0, vals))
+        # join every accepted piece of the same line (the first one's values
+        # win over the new piece's; the joined line may reach further pieces)
+        line, new = (hits, w0, vals), True
         q = 0
         while q < len(acc):
             sep = _overlap_sep(line[1], line[2], acc[q][1], acc[q][2])
             if sep is not None and sep <= gate_m:
-                line = _merge_line(line, acc.pop(q))
-                q = 0
+                line = _merge_line(acc.pop(q), line) if new else _merge_line(line, acc.pop(q))
+                new, q = False, 0
                 continue
             q += 1
         acc.append(line)
@@ -904,8 +899,7 @@ def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: flo
                     np.add.at(prior[a - b], r + b, lam * ca * cb)
     prior[0] += eps
     ww = np.full(v.size, 1.0 / sigma_v_m ** 2)
-    c = np.asarray(group_median(v + d0[xi], gid)[1])
-    c_pri = c.copy()
+    c_pri = np.asarray(group_median(v + d0[xi], gid)[1])   # a weak prior on each line's offset
     for it in range(iters):
         ab = prior.copy()
         ab[0] += np.bincount(kh, ww * (1 - wh) ** 2, n_k) + np.bincount(kh + 1, ww * wh ** 2, n_k)

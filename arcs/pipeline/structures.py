@@ -6,8 +6,8 @@ height ``h_max_m`` above the road surface).  Occupied chainage bins are
 joined into runs; runs closer than ``merge_gap_m`` are one structure (the
 joints of a bridge deck, light openings in a tunnel roof).  A bin right at
 either end of a run holding a pair of points is the structure's edge (the
-bottom of a sign panel cut by two beams of one scan), a lone echo is not.  The kind
-follows from the length along the drive and the height:
+bottom of a sign panel cut by two beams of one scan), a lone echo is not.
+The kind follows from the length along the drive and the height:
 
 - ``tunnel``  long (>= ``tunnel_min_m``),
 - ``bridge``  a deck (>= ``bridge_min_m``),
@@ -243,7 +243,7 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
         # a bin right at either end holding a pair of points is the
         # structure's edge (a sign panel's bottom cut by two beams of one
         # scan), not a stray echo
-        edge = (((bins == a - 1) | (bins == e + 1)) & (cnt >= o["min_pts_edge"]))
+        edge = ((bins == a - 1) | (bins == e + 1)) & (cnt >= o["min_pts_edge"])
         m = ((bins >= a) & (bins <= e)) | edge
         n_pts = int(cnt[m].sum())
         if n_pts < o["min_pts"]:
