@@ -14,7 +14,11 @@ the background: ``r = r_f + w (r_b - r_f)`` with ``w`` the fraction of the
 footprint disc on the background, and its reflectivity is higher than both
 neighbours (``max(I_f, I_b) (1.3 + 0.4 sin(pi w))``).  The edge is located
 exactly by bisection of the scan angle between the two beams that hit
-different surfaces.  Beyond 1.6 m the background falls outside the pulse
+different surfaces; ``r_f`` and ``r_b`` are the ranges of the two surfaces
+at the centroids of their parts of the footprint (a surface seen
+obliquely, a sign's bottom from the next lane, changes range across the
+footprint: a beam almost wholly on it returns nearly its own range, not
+the range at the edge).  Beyond 1.6 m the background falls outside the pulse
 window (the paper's "limited range effect") and nothing mixes; nor does
 it with the front object nearer than 63 cm (same section).
 
@@ -184,12 +188,14 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
             & (np.minimum(r_lo, r_hi) > MIX_NEAR)
         if np.any(ok):
             ci, cb, lo, hi, r_lo, r_hi = ci[ok], cb[ok], lo[ok], hi[ok], r_lo[ok], r_hi[ok]
+            k_lo, tscan = k_lo[ok], tscan[ok]
             phe = 0.5 * (lo + hi)
             r_f = np.minimum(r_lo, r_hi)
             r_b = np.maximum(r_lo, r_hi)
             alpha = (a_fp + b_fp * r_f) / (2 * r_f)
             step = math.radians(spec.step_deg)
             kk = int(math.ceil(alpha.max() / step)) + 1
+            k_hi = key[ci, cb + 1]
             rows = []
             for o in range(-kk, kk + 2):
                 j = cb + o
@@ -199,14 +205,34 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
                 strad = okj & (np.abs(c) < 1.0)
                 if not np.any(strad):
                     continue
-                w_bg_hi = _disc_fraction(c)          # fraction at angles > edge
-                w = np.where(r_hi > r_lo, w_bg_hi, 1.0 - w_bg_hi)
-                rows.append(np.column_stack([ci, jj, w, r_f, r_b, cb, strad.astype(float)])[strad])
+                rows.append(np.column_stack([np.flatnonzero(strad), jj[strad], c[strad]]))
             if rows:
                 m = np.concatenate(rows)
-                si, bj = m[:, 0].astype(np.int64), m[:, 1].astype(np.int64)
-                w, rf, rb, cbm = m[:, 2], m[:, 3], m[:, 4], m[:, 5].astype(np.int64)
-                rmix = rf + w * (rb - rf)
+                e, bj, c = m[:, 0].astype(np.int64), m[:, 1].astype(np.int64), m[:, 2]
+                si, cbm = ci[e], cb[e]
+                # the footprint's two parts, at angles above and below the
+                # edge, each return the range of its own surface at the
+                # part's centroid: a surface seen obliquely changes range
+                # across the footprint, so the edge's range would misplace
+                # a beam almost wholly on one surface by up to a beam
+                # spacing's worth of range
+                f_hi = _disc_fraction(c)                 # fraction at angles > edge
+                cap = (2.0 / 3.0) * np.clip(1.0 - c * c, 0.0, 1.0) ** 1.5
+                x_hi = cap / np.maximum(np.pi * f_hi, 1e-12)
+                x_lo = -cap / np.maximum(np.pi * (1.0 - f_hi), 1e-12)
+                r_sides = []
+                for x_c, k_side, r_edge in ((x_lo, k_lo[e], r_lo[e]), (x_hi, k_hi[e], r_hi[e])):
+                    ang = phi[bj] + alpha[e] * x_c
+                    rc, kc, fc = world.cast_rays(tscan[e] + (ang - phi[0]) / (2 * np.pi) * P, ang,
+                                                 spec.lever_true, spec.rvs_true, tr_g, tr_d, spec.rmax)
+                    same = np.where(kc != HIT_NONE, kc * 8 + fc, -999) == k_side
+                    r_sides.append(np.where(same & np.isfinite(rc), rc, r_edge))
+                r_lo_c, r_hi_c = r_sides
+                front_hi = r_hi[e] < r_lo[e]
+                w = np.where(front_hi, 1.0 - f_hi, f_hi)  # fraction on the background
+                rf = np.where(front_hi, r_hi_c, r_lo_c)
+                rb = np.where(front_hi, r_lo_c, r_hi_c)
+                rmix = (1.0 - f_hi) * r_lo_c + f_hi * r_hi_c
                 err = rmix - r_out[si, bj]
                 # one label per beam: the edge that moves it most
                 order = np.lexsort((-np.abs(err), si * B + bj))

@@ -49,7 +49,8 @@ contract's ``1/f`` differs by the clock drift, < 1 us over a scan).
 Mixed pixels: ``mixed_sensor`` (M,) index into ``meta['sick_sensors']``,
 ``mixed_scan`` (M,) decoded scan index, ``mixed_beam`` (M,),
 ``mixed_error_m`` (M,) recorded minus true (beam-centre) range before noise,
-``mixed_r_front`` / ``mixed_r_back`` (M,) the two ranges at the edge,
+``mixed_r_front`` / ``mixed_r_back`` (M,) the ranges of the front and the
+background that were mixed (each at the centroid of its part of the footprint),
 ``mixed_w`` (M,) footprint fraction on the background.
 
 Lanes: ``lane_chainage`` (L,) every metre of the drive, ``lane_line_offsets``

@@ -284,6 +284,22 @@ def test_mixed_pixels_labelled_between_front_and_back(clean):
         assert higher and np.mean(higher) > 0.9
 
 
+def test_a_beam_almost_wholly_on_one_surface_returns_nearly_its_own_range(clean):
+    """A mixed pixel's footprint parts each return their own surface's range
+    at the part's centroid: a beam 90 % or more on one surface (a sign's
+    bottom seen obliquely from the next lane, where the range changes
+    across the footprint) is moved from its own range by at most its
+    footprint share on the other surface times the depth step, not by the
+    range difference between its centre and the edge."""
+    m = load_truth(clean).mixed
+    w, err = m["w"], m["error_m"]            # error_m: recorded minus the beam's own range
+    step = np.abs(m["r_back"] - m["r_front"])
+    share = np.minimum(w, 1.0 - w)            # the footprint on the other surface
+    near = share <= 0.1
+    assert near.sum() >= 5
+    assert np.all(np.abs(err[near]) <= share[near] * step[near] + 0.003)
+
+
 def _digest(folder):
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(folder.iterdir()) if p.name != "truth.json"}
