@@ -46,6 +46,10 @@ MIX_MIN, MIX_MAX = 0.06, 1.6     # Ye section II: 6 cm .. 1.6 m
 # Ye section II: with the front object nearer than 63 cm its reflectivity
 # drops abruptly, the background dominates and no mixed pixel is noticeable
 MIX_NEAR = 0.63
+# a mixed pixel moved by no more than this many sigma of the scanner's range
+# noise measured its own surface as well as a clean beam (no filter can tell
+# it from one): its hit point counts among the scanned points of the truth
+MIX_SCANNED_K = 2.0
 _BISECT = 16
 
 
@@ -165,6 +169,7 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
     ci, cb = np.nonzero(cand)
     mixed_rows = np.zeros((0, 7))
     mixed_mask = np.zeros((S, B), bool)
+    mixed_gross = np.zeros((S, B), bool)      # moved by more than MIX_SCANNED_K sigma
     if ci.size:
         lo = phi[cb].copy()
         hi = phi[cb + 1].copy()
@@ -244,6 +249,7 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
                 r_out[si, bj] = rmix
                 rem[si, bj] = i_f * (1.3 + 0.4 * np.sin(np.pi * w))
                 mixed_mask[si, bj] = True
+                mixed_gross[si, bj] = np.abs(err) > MIX_SCANNED_K * spec.sigma
 
     # --- noise, limits, quantisation -------------------------------------------
     r_meas = r_out.copy()
@@ -260,7 +266,7 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
     if np.any(is_slab) and world.slab_overhead.size:
         ov = np.zeros((S, B), bool)
         ov[is_slab] = world.slab_overhead[hit[is_slab]]
-        use = ov & valid & ~mixed_mask
+        use = ov & valid & ~mixed_gross
         if np.any(use):
             si, bj = np.nonzero(use)
             p = xyz[si, bj]

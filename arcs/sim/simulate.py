@@ -28,7 +28,7 @@ from arcs.io.sick import encode_scans
 from arcs.io.xsens import encode_mtdata2_many
 from arcs.session import rot_rpy
 from arcs.sim.motion import DT, compute_drive
-from arcs.sim.scanner import ScannerSpec, simulate_chunk
+from arcs.sim.scanner import MIX_SCANNED_K, ScannerSpec, simulate_chunk
 from arcs.sim.scene import build_world, load_scene
 from arcs.sim.streams import StreamWriter, arrivals, write_stream
 from arcs.sim.truth import Truth
@@ -446,6 +446,8 @@ def simulate(scene_path, out, *, seed: int = 0, noise: bool = True, duration_s: 
             "step_deg": spec.step_deg, "n_beams": spec.n_beams, "footprint": list(spec.footprint),
             "range_m": [spec.rmin, spec.rmax], "sigma_m": spec.sigma if noise else 0.0,
             "bias_m": spec.bias if noise else 0.0, "records": r["records"], "bytes": r["bytes"],
+            # mixed pixels moved by no more than this count among the scanned points
+            "mixed_scanned_max_m": MIX_SCANNED_K * spec.sigma,
         }
     im = sc["imu"]
     sens_meta[im["id"]] = {

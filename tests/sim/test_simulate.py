@@ -119,11 +119,20 @@ def test_faults_present(clean):
 
 
 def _rebuild(tr, ses, sid):
+    """Noise-free points of the beams the scanned truth counts: clean ones,
+    and mixed ones moved by no more than ``mixed_scanned_max_m`` (their
+    beam-centre point: the recorded range less the mixing)."""
     ss = read_sick(ses.path(ses.sensor(sid)))
     r = ss.ranges_mm / 1000.0
+    m = tr.mixed
+    sel = m["sensor"] == sid
+    sc, bm, err = m["scan"][sel], m["beam"][sel], m["error_m"][sel]
+    small = (np.abs(err) <= tr.meta["sensors"][sid]["mixed_scanned_max_m"]) & (r[sc, bm] > 0)
+    r[sc[small], bm[small]] -= err[small]
     pts = tr.beam_points(sid, np.arange(r.shape[0]), r)
-    mixed = tr.mixed_mask(sid, r.shape)
-    ok = np.isfinite(pts[..., 0]) & ~mixed
+    gross = np.zeros(r.shape, bool)
+    gross[sc[~small], bm[~small]] = True
+    ok = np.isfinite(pts[..., 0]) & ~gross
     p = pts[ok]
     return p, ss, ok
 
@@ -298,6 +307,41 @@ def test_a_beam_almost_wholly_on_one_surface_returns_nearly_its_own_range(clean)
     near = share <= 0.1
     assert near.sum() >= 5
     assert np.all(np.abs(err[near]) <= share[near] * step[near] + 0.003)
+
+
+def test_a_beam_almost_wholly_on_a_sign_counts_among_the_scanned_points(tmp_path):
+    """The scanned truth counts mixed pixels that the mixing moved by no more
+    than 2 sigma of the scanner's noise (no filter can tell them from clean
+    beams).  In this drive (bridge-3lane, seed 68) the only beams on the
+    lane-3 sign's lowest part touch the gantry behind it with a sliver of
+    their footprint: without them the truth would sit 0.3 m above the sign."""
+    out = tmp_path / "s"
+    simulate(ROOT / "data" / "scenes" / "bridge-3lane.toml", out, seed=68)
+    tr = load_truth(out)
+    m = tr.mixed
+    lowest_mixed = {}
+    for sid in ("lms111", "lms4000"):
+        lim = tr.meta["sensors"][sid]["mixed_scanned_max_m"]
+        sel = np.flatnonzero((m["sensor"] == sid) & (np.abs(m["error_m"]) <= lim))
+        # the beam-centre range: the mixed range less the mixing
+        r_true = m["r_front"][sel] + m["w"][sel] * (m["r_back"][sel] - m["r_front"][sel]) - m["error_m"][sel]
+        R = np.zeros((sel.size, tr.scans[sid].n_beams))
+        R[np.arange(sel.size), m["beam"][sel]] = r_true
+        p = tr.beam_points(sid, m["scan"][sel], R)[np.arange(sel.size), m["beam"][sel]]
+        x, y, z = p.T
+        on = (tr.structure_at(x, y) > 0) & (np.abs(z - tr.underside_z(x, y)) < 0.003)
+        clr, sid_at, lane = z - tr.road_z(x, y), tr.structure_at(x, y), tr.lane_of(x, y)
+        for k in np.flatnonzero(on & (lane > 0)):
+            key = (int(sid_at[k]), int(lane[k]))
+            lowest_mixed[key] = min(lowest_mixed.get(key, np.inf), clr[k])
+    exercised = 0
+    for st in tr.structures:
+        for ln in st["lanes"]:
+            got = (ln["scanned"]["overall"] or {}).get("clearance_m", np.inf)
+            low = lowest_mixed.get((st["id"], ln["lane"]), np.inf)
+            assert got <= low + 0.001, (st["name"], ln["lane"])
+            exercised += bool(low < got + 0.001 and np.isfinite(low))
+    assert exercised >= 1
 
 
 def _digest(folder):
