@@ -101,11 +101,12 @@ def _heartbeat(what: str, stop: threading.Event, every: float = 30.0) -> None:
 
 def session(duration_s: float) -> Path:
     """The cached simulated session of ``duration_s`` seconds (generated
-    when missing or when the scene changed; beyond 600 s from the 1-hour
-    scene)."""
+    when missing or when the scene or the simulator changed; beyond 600 s
+    from the 1-hour scene)."""
     scene = SCENE_1H if duration_s > 600.0 else _scene()
+    sim = hashlib.sha256(b"".join(p.read_bytes() for p in sorted((ROOT / "arcs" / "sim").glob("*.py"))))
     key = {"scene": hashlib.sha256(scene.read_bytes()).hexdigest()[:16],
-           "duration_s": float(duration_s), "seed": SEED}
+           "simulator": sim.hexdigest()[:16], "duration_s": float(duration_s), "seed": SEED}
     out = CACHE / f"long_{int(round(duration_s))}s"
     stamp = out / "bench_stamp.json"
     if stamp.is_file() and (out / "session.toml").is_file():
