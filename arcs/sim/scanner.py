@@ -196,7 +196,6 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
             k_lo, tscan = k_lo[ok], tscan[ok]
             phe = 0.5 * (lo + hi)
             r_f = np.minimum(r_lo, r_hi)
-            r_b = np.maximum(r_lo, r_hi)
             alpha = (a_fp + b_fp * r_f) / (2 * r_f)
             step = math.radians(spec.step_deg)
             kk = int(math.ceil(alpha.max() / step)) + 1
