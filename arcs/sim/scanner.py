@@ -47,8 +47,9 @@ MIX_MIN, MIX_MAX = 0.06, 1.6     # Ye section II: 6 cm .. 1.6 m
 # drops abruptly, the background dominates and no mixed pixel is noticeable
 MIX_NEAR = 0.63
 # a mixed pixel moved by no more than this many sigma of the scanner's range
-# noise measured its own surface as well as a clean beam (no filter can tell
-# it from one): its hit point counts among the scanned points of the truth
+# noise measured its own surface about as well as a clean beam (its range is
+# within the noise of its own): its hit point counts among the scanned
+# points of the truth
 MIX_SCANNED_K = 2.0
 _BISECT = 16
 

@@ -86,8 +86,8 @@ passed (road s in ``road_s_driven_m``); ``scanned`` is the minimum of
 ``z_hit - road_z`` over the noise-free (beam-centre) hit points of valid,
 decoded beams on overhead surfaces inside the lane that no mixing moved by
 more than ``sensors[id]['mixed_scanned_max_m']`` (2 sigma of the scanner's
-range noise: a beam 99 % on a sign's bottom measures it as well as a clean
-one, and no filter can tell it from one) (``n_points``: scans
+range noise: a beam 99 % on a sign's bottom measures it about as well as a
+clean one) (``n_points``: scans
 that contributed a point; ``scan``/``beam`` of the minimum).  ``near_min_chainage_m``
 [lo, hi] is the chainage range of the cross-sections (dense) or scanned
 points whose clearance is within 2 mm of the minimum (a flat underside has

@@ -311,8 +311,8 @@ def test_a_beam_almost_wholly_on_one_surface_returns_nearly_its_own_range(clean)
 
 def test_a_beam_almost_wholly_on_a_sign_counts_among_the_scanned_points(tmp_path):
     """The scanned truth counts mixed pixels that the mixing moved by no more
-    than 2 sigma of the scanner's noise (no filter can tell them from clean
-    beams).  In this drive (bridge-3lane, seed 68) the only beams on the
+    than 2 sigma of the scanner's noise (their ranges are within the noise
+    of their own).  In this drive (bridge-3lane, seed 68) the only beams on the
     lane-3 sign's lowest part touch the gantry behind it with a sliver of
     their footprint: without them the truth would sit 0.3 m above the sign."""
     out = tmp_path / "s"
@@ -329,8 +329,8 @@ def test_a_beam_almost_wholly_on_a_sign_counts_among_the_scanned_points(tmp_path
         R[np.arange(sel.size), m["beam"][sel]] = r_true
         p = tr.beam_points(sid, m["scan"][sel], R)[np.arange(sel.size), m["beam"][sel]]
         x, y, z = p.T
-        on = (tr.structure_at(x, y) > 0) & (np.abs(z - tr.underside_z(x, y)) < 0.003)
-        clr, sid_at, lane = z - tr.road_z(x, y), tr.structure_at(x, y), tr.lane_of(x, y)
+        sid_at, lane, clr = tr.structure_at(x, y), tr.lane_of(x, y), z - tr.road_z(x, y)
+        on = (sid_at > 0) & (np.abs(z - tr.underside_z(x, y)) < 0.003)
         for k in np.flatnonzero(on & (lane > 0)):
             key = (int(sid_at[k]), int(lane[k]))
             lowest_mixed[key] = min(lowest_mixed.get(key, np.inf), clr[k])
