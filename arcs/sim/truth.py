@@ -209,6 +209,14 @@ class Truth:
         out[m["scan"][sel], m["beam"][sel]] = True
         return out
 
+    def mixed_scanned(self, sensor: str) -> np.ndarray:
+        """Bool over :attr:`mixed`: the sensor's mixed pixels that the scanned
+        truth counts (moved by the mixing by at most
+        ``sensors[id]['mixed_scanned_max_m']``; none in older truths)."""
+        m = self.mixed
+        lim = self.meta["sensors"][sensor].get("mixed_scanned_max_m", -1.0)
+        return (m["sensor"] == sensor) & (np.abs(m["error_m"]) <= lim)
+
     # --- trajectory -------------------------------------------------------------
     def pose(self, t) -> tuple[np.ndarray, Rotation]:
         """Reference point position (n, 3) and R_enu_from_vehicle at host times t."""

@@ -127,7 +127,7 @@ def _rebuild(tr, ses, sid):
     m = tr.mixed
     sel = m["sensor"] == sid
     sc, bm, err = m["scan"][sel], m["beam"][sel], m["error_m"][sel]
-    small = (np.abs(err) <= tr.meta["sensors"][sid]["mixed_scanned_max_m"]) & (r[sc, bm] > 0)
+    small = tr.mixed_scanned(sid)[sel] & (r[sc, bm] > 0)
     r[sc[small], bm[small]] -= err[small]
     pts = tr.beam_points(sid, np.arange(r.shape[0]), r)
     gross = np.zeros(r.shape, bool)
@@ -321,8 +321,7 @@ def test_a_beam_almost_wholly_on_a_sign_counts_among_the_scanned_points(tmp_path
     m = tr.mixed
     lowest_mixed = {}
     for sid in ("lms111", "lms4000"):
-        lim = tr.meta["sensors"][sid]["mixed_scanned_max_m"]
-        sel = np.flatnonzero((m["sensor"] == sid) & (np.abs(m["error_m"]) <= lim))
+        sel = np.flatnonzero(tr.mixed_scanned(sid))
         # the beam-centre range: the mixed range less the mixing
         r_true = m["r_front"][sel] + m["w"][sel] * (m["r_back"][sel] - m["r_front"][sel]) - m["error_m"][sel]
         R = np.zeros((sel.size, tr.scans[sid].n_beams))
