@@ -9,6 +9,11 @@ STAMP   := $(VENV)/.installed
 ARCS    := $(BIN)/arcs
 SAMPLE  := data/sample/tunnel-apb
 DEMO    := build/demo
+# numba compiles the pipeline's kernels on first use (about 20 s) and caches
+# them beside their modules; the demo compiles them before its timed run,
+# again only when a file with kernels changed.
+KERNELS := $(shell grep -rl --include="*.py" numba arcs/pipeline arcs/io 2>/dev/null)
+WARM    := $(VENV)/.kernels-compiled
 
 .PHONY: demo test bench lint sysdeps clean help
 
@@ -35,7 +40,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
-demo: sysdeps $(STAMP)
+$(WARM): $(STAMP) $(KERNELS)
+	@echo "compiling the numba kernels (once after an install or a change; about 20 s)"
+	@rm -rf build/warmup && mkdir -p build
+	@$(ARCS) process $(SAMPLE) --out build/warmup --no-pdf >build/warmup.log 2>&1 || \
+	  { cat build/warmup.log; exit 1; }
+	@rm -rf build/warmup build/warmup.log
+	@touch $(WARM)
+
+demo: sysdeps $(WARM)
 	@bash scripts/demo.sh $(ARCS) $(SAMPLE) $(DEMO)
 
 test: sysdeps $(STAMP)

@@ -7,7 +7,7 @@ matplotlib is not a dependency; these are small purpose-made plots:
 - :func:`profile_svg`: clearance along the structure, one line per lane;
 - :func:`plan_svg`: decimated plan view, straightened along the structure;
 - :func:`viewer_payload`: the point data for the inline 3D viewer
-  (``reports/viewer.js``);
+  (``arcs/report/templates/viewer.js``);
 - :func:`render_3d_png`: a pyvista off-screen render for print.
 
 Point markers are written with vectorised string operations (numpy char
@@ -510,7 +510,7 @@ def _colour_index(det, rel, cls, c):
 
 
 def viewer_payload(det, lane_results: list[dict], units: Units, *, max_points: int = 40000) -> str | None:
-    """JSON for the inline 3D viewer (``reports/viewer.js``), or None.
+    """JSON for the inline 3D viewer (``arcs/report/templates/viewer.js``), or None.
 
     Points (local frame of :func:`_points3d`, metres) are sent as
     little-endian float32 and uint8 class codes, base64 encoded; each lane

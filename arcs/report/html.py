@@ -1,6 +1,6 @@
 """Render the survey report (HTML) from a :class:`~arcs.report.data.Survey`.
 
-One Jinja2 template (``reports/report.html.j2``) with autoescaping serves
+One Jinja2 template (``arcs/report/templates/report.html.j2``) with autoescaping serves
 both outputs: ``medium="screen"`` for ``report.html`` (inline CSS, SVG,
 PNG data URIs and the 3D viewer script, nothing fetched from the network)
 and ``medium="print"`` for the PDF (no script; the 3D view is a pyvista
@@ -15,7 +15,7 @@ import base64
 import datetime as _dt
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
+from importlib import resources
 
 from markupsafe import Markup
 
@@ -27,7 +27,9 @@ from arcs.report.units import Units, make_units
 
 __all__ = ["ReportOptions", "build_context", "render_html", "TEMPLATES"]
 
-TEMPLATES = Path(__file__).resolve().parents[2] / "reports"
+# The templates and static files ship inside the package (package data), so a
+# wheel, an sdist and an editable install all find them the same way.
+TEMPLATES = resources.files("arcs.report") / "templates"
 
 # LMS111 / LMS400 operating limits quoted in the paper, section 5:
 # single shock 15 g, vibration 5 g (50..150 Hz).
@@ -570,12 +572,18 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
     }
 
 
+def _template_source(name: str) -> str | None:
+    """A template's text from the package data (a Jinja2 FunctionLoader)."""
+    f = TEMPLATES / name
+    return f.read_text(encoding="utf-8") if f.is_file() else None
+
+
 def _env():
     import jinja2
 
     if not (TEMPLATES / "report.html.j2").is_file():
-        raise ArcsError(f"{TEMPLATES}: report templates not found (reports/report.html.j2)")
-    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)),
+        raise ArcsError(f"{TEMPLATES}: report templates not found (report.html.j2): reinstall arcs")
+    return jinja2.Environment(loader=jinja2.FunctionLoader(_template_source),
                               autoescape=jinja2.select_autoescape(["html", "j2"], default=True),
                               undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
 

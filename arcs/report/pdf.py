@@ -1,7 +1,7 @@
 """report.pdf: the print rendering of the report template through WeasyPrint.
 
 WeasyPrint lays out the same HTML with the ``@media print`` rules of
-``reports/report.css`` (A4, running header, "Page n of m" footer).  Figures
+``arcs/report/templates/report.css`` (A4, running header, "Page n of m" footer).  Figures
 are inline SVG (vector in the PDF); the 3D view is a pyvista render
 embedded at 1400 px over the text width (about 200 dpi on A4).
 """
