@@ -9,7 +9,7 @@ STAMP   := $(VENV)/.installed
 ARCS    := $(BIN)/arcs
 SAMPLE  := data/sample/tunnel-apb
 DEMO    := build/demo
-# numba compiles the pipeline's kernels on first use (about 20 s) and caches
+# numba compiles the pipeline's kernels on first use (about 25 s of CPU) and caches
 # them beside their modules; the demo compiles them before its timed run,
 # again only when a file with kernels changed.
 KERNELS := $(shell grep -rl --include="*.py" numba arcs/pipeline arcs/io 2>/dev/null)
@@ -41,7 +41,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 $(WARM): $(STAMP) $(KERNELS)
-	@echo "compiling the numba kernels (once after an install or a change; about 20 s)"
+	@echo "compiling the numba kernels (once after an install or a change; about 25 s of CPU)"
 	@rm -rf build/warmup && mkdir -p build
 	@$(ARCS) process $(SAMPLE) --out build/warmup --no-pdf >build/warmup.log 2>&1 || \
 	  { cat build/warmup.log; exit 1; }
