@@ -48,8 +48,10 @@ def _dependency_dirs() -> list[str]:
 
 
 def test_wheel_installs_and_processes(tmp_path):
-    pytest.importorskip("setuptools", minversion="77",
-                        reason="building the wheel offline needs setuptools>=77: pip install -e '.[test]'")
+    setuptools = pytest.importorskip("setuptools")
+    if int(setuptools.__version__.split(".")[0]) < 77:
+        pytest.skip(f"setuptools {setuptools.__version__} cannot build arcs offline (needs >=77, "
+                    f"for the SPDX license field): pip install -e '.[test]'")
     assert (SAMPLE / "session.toml").is_file()
     dist, work = tmp_path / "dist", tmp_path / "work"
     dist.mkdir()
