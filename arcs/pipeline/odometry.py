@@ -137,7 +137,8 @@ def _runs(mask):
 def compute_odometry(t, pulses, cfg, *, pressure_t=None, pressure_kpa=None,
                      yaw_rate_t=None, yaw_rate=None, window_s: float = 0.5,
                      a_max: float = 8.0, tol_abs: float = 0.08, tol_rel: float = 0.01,
-                     track_m: float | None = None, wheelbase_m: float | None = None) -> Odometry:
+                     track_m: float | None = None, wheelbase_m: float | None = None,
+                     a_dir: float = 0.5, tol_dir_pulses: float = 1.5, tol_dir_rel: float = 0.002) -> Odometry:
     """Reference-point distance and speed from four wheel counters.
 
     Parameters
@@ -164,6 +165,15 @@ def compute_odometry(t, pulses, cfg, *, pressure_t=None, pressure_kpa=None,
     tol_abs, tol_rel : float
         Allowed disagreement of a wheel with the consensus: ``tol_abs +
         tol_rel * |v|`` m/s.
+    a_dir, tol_dir_pulses, tol_dir_rel : float
+        Slip has a sign: a braked wheel turns slower than the ground, a
+        driven one faster.  While the vehicle decelerates faster than
+        ``a_dir`` (m/s^2) a wheel slower than the second fastest by more
+        than ``tol_dir_pulses`` pulses per smoothing window plus
+        ``tol_dir_rel * |v|`` is left out (while accelerating, one faster
+        than the second slowest): a pair of wheels slipping a few percent
+        together under braking pulls the four-wheel consensus by half of
+        it but stays inside the consensus tolerance.
 
     Returns
     -------
@@ -226,9 +236,15 @@ def compute_odometry(t, pulses, cfg, *, pressure_t=None, pressure_kpa=None,
     good = np.ones((n, 4), dtype=bool)
     acc = _smoothed_rate(t, v_w, window_s)                  # mean dv/dt over the window
     implausible = np.abs(acc) > a_max
+    # the sign of slip: braking slows a wheel, traction speeds it up
+    a_cons = _smoothed_rate(t, cons, window_s)
+    srt = np.sort(ve, axis=1)
+    tol_d = (tol_dir_pulses * circ * float(cfg.radius_m) / window_s + tol_dir_rel * np.abs(srt[:, 2]))[:, None]
+    directional = np.where((a_cons < -a_dir)[:, None], ve < srt[:, 2:3] - tol_d,
+                           np.where((a_cons > a_dir)[:, None], ve > srt[:, 1:2] + tol_d, False))
     for _ in range(2):
         tol = tol_abs + tol_rel * np.abs(cons)
-        good = (np.abs(ve - cons[:, None]) <= tol[:, None]) & ~implausible
+        good = (np.abs(ve - cons[:, None]) <= tol[:, None]) & ~implausible & ~directional
         some = good.any(axis=1)
         cons = np.where(some, (ve * good).sum(axis=1) / np.maximum(good.sum(axis=1), 1), cons)
     bad = ~good

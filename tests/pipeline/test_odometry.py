@@ -21,7 +21,8 @@ def _drive(slip=None, T=120.0, hz=100.0):
     if slip is not None:
         k, t0, t1, factor = slip
         sel = (tr > t0) & (tr < t1)
-        vel[sel, k] *= factor
+        for kk in np.atleast_1d(k):
+            vel[sel, kk] *= factor
     # pressures: FL under-inflated, all warming up slowly; TPMS at 1 Hz
     pt = t[::100]
     pk = np.stack([200 + 0.1 * (pt - t[0]), 240 + 0.1 * (pt - t[0]),
@@ -60,6 +61,28 @@ def test_spinning_wheel_is_left_out():
     odo = compute_odometry(t, pulses, CFG, pressure_t=pt, pressure_kpa=pk, yaw_rate_t=t, yaw_rate=w)
     assert [e["wheel"] for e in odo.events] == ["FR"]
     assert abs(odo.distance[-1] - dist[-1]) / dist[-1] < 5e-4
+
+
+def test_wheel_pair_slipping_under_braking_is_left_out():
+    # both rear wheels 2 % slower than the ground while braking at 1.5 m/s^2
+    # (100.5 .. 104 s, 0.5 m of slip): the median of four sits 1 % low,
+    # inside the consensus tolerance, so all four were kept and the
+    # reference lost half of it
+    def err(slip, a, b):
+        t, pulses, pt, pk, w, dist = _drive(slip=slip)
+        odo = compute_odometry(t, pulses, CFG, pressure_t=pt, pressure_kpa=pk, yaw_rate_t=t, yaw_rate=w)
+        tr = t - t[0]
+        sel = (tr > a) & (tr < b)
+        return (odo.distance[sel][-1] - odo.distance[sel][0]) - (dist[sel][-1] - dist[sel][0]), odo
+    base, _ = err(None, 99.0, 106.0)
+    lost, odo = err(((2, 3), 100.5, 104.0, 0.98), 99.0, 106.0)
+    assert abs(lost - base) < 0.02, (lost, base)
+    assert {e["wheel"] for e in odo.events} == {"RL", "RR"}
+    # the same pair spinning 2 % fast while accelerating at 2 m/s^2
+    base, _ = err(None, 1.0, 10.0)
+    gained, odo = err(((2, 3), 2.5, 9.0, 1.02), 1.0, 10.0)
+    assert abs(gained - base) < 0.02, (gained, base)
+    assert {e["wheel"] for e in odo.events} == {"RL", "RR"}
 
 
 def test_yaw_rate_from_quat():
