@@ -485,9 +485,9 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     gamma, squat = path_elevation(att, odo, imu.acc, imu_cfg.rotation, imu_cfg.lever_arm_m, rel_pitch=rel)
     quality["odometer"]["suspension_squat"] = squat
     try:
-        height = None
-        if squat.get("source") == "scanner":
-            height = ride_height(att, odo, gamma, rel)
+        # the body's bounce over the road (from the same scans, whichever
+        # source gave the squat)
+        height = ride_height(att, odo, gamma, rel)
         traj = dead_reckon(att, odo, t0, elevation=gamma, height=height)
     except ValueError as err:
         raise SessionError(f"{session.manifest}: {err}") from None

@@ -466,7 +466,7 @@ def _relative_pitch_kernel(r_mm, ca, sa, R, lev, lo, hi, road_gate, min_beams, f
         xs_out[i] = xs
 
 
-def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior, dist):
+def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior, dist, half_chord=0.0):
     """Squat coefficient k (rad per m/s^2, body elevation against the road)
     from the scanners' per-scan body-vs-road pitch (:func:`scan_relative_pitch`).
 
@@ -494,7 +494,7 @@ def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior
     # the IMU-only first estimate; its error is second order)
     d = np.maximum.accumulate(np.asarray(dist, dtype=np.float64))
     d_s = np.interp(ts, t, d)
-    th = th - (np.interp(d_s, d, gamma_prior) - np.interp(d_s + 0.5 * xs, d, gamma_prior))
+    th = th - (np.interp(d_s + half_chord, d, gamma_prior) - np.interp(d_s + 0.5 * xs, d, gamma_prior))
     a_s = np.interp(ts, t, a_long)
     tt = ts - ts[0]
     y, x, tt1 = (_box(ts, _box(ts, q, reg_smooth_s), reg_smooth_s) for q in (th, a_s, tt))
@@ -512,7 +512,8 @@ def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior
 
 def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, lever_imu=None, *,
                    rel_pitch=None, smooth_s: float = 1.0, reg_smooth_s: float = 2.0,
-                   segment_s: float = 10.0, scan_segment_s: float = 60.0, max_squat_deg: float = 2.0):
+                   segment_s: float = 10.0, scan_segment_s: float = 60.0, max_squat_deg: float = 2.0,
+                   chord_m: float | None = None):
     """Elevation angle (rad, + up) of the reference point's path at ``att.t``.
 
     The body x axis is not the direction of travel: the suspension pitches
@@ -520,8 +521,15 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
     braking (squat/dive, a fraction of a degree per m/s^2) and in its own
     oscillation.  Dead reckoning along the body axis turns 0.35 deg of
     squat during a 40 -> 70 km/h acceleration into 0.5 m of false climb.
-    Model: ``gamma_path = gamma_body + c * a_long`` (a_long from the
-    odometer), smoothed over ``smooth_s`` to drop the oscillation.  ``c``
+    And the body rests on both axles: on a vertical curve its x axis is
+    the chord from the rear wheels to the front ones, whose slope is the
+    road's half a wheelbase ahead of the reference point (the rear-axle
+    centre); along it a -4 % -> +3.5 % sag climbs L/2 x 7.5 % = 0.11 m too
+    high.  So the path's slope at travelled distance ``d`` is the body's
+    when the reference point was at ``d - chord_m`` (default half the
+    odometer's wheelbase).  Model: ``gamma_path(d) = gamma_body(d - chord_m)
+    + c * a_long(d - chord_m)`` (a_long from the odometer), smoothed over
+    ``smooth_s`` to drop the oscillation.  ``c``
     comes from the IMU's vertical channel: the vertical velocity integrated
     from the accelerometers minus ``v sin(gamma_body)`` is ``c v a_long``
     plus the integrated accelerometer bias / gravity error, modelled as a
@@ -534,6 +542,9 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
         ``att.index`` of the IMU stream (None: no squat estimate, c = 0).
     R_vehicle_from_imu : (3, 3)
     lever_imu : (3,) IMU lever arm (m, vehicle frame), optional
+    chord_m : float, optional
+        Half the wheelbase (m); default ``odo.wheelbase_m / 2``, 0 without
+        one (the body axis is the path's).
     rel_pitch : (t_scan (S,), theta (S,), x_s (S,)), optional
         The body's pitch against the road seen by a scanner and the scanned
         line's x (:func:`scan_relative_pitch`).  When it determines the
@@ -554,7 +565,17 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
     gamma_b = np.arcsin(np.clip(xa[:, 2], -1, 1))
     v = odo.speed_at(t)
     a_long = _box(t, np.gradient(v, t), 1.0) if t.size > 2 else np.zeros_like(t)
-    c, info = 0.0, {"squat_deg_per_mps2": 0.0, "used": False}
+    # the body rests on both axles: its x axis is the chord from the rear
+    # wheels to the front ones, the road's slope half a wheelbase ahead of
+    # the reference point; the path's slope here is the body's of when the
+    # reference point was that much behind
+    half = 0.5 * float(getattr(odo, "wheelbase_m", 0.0)) if chord_m is None else float(chord_m)
+    a_now = a_long
+    if half > 0 and t.size > 2:
+        d = np.maximum.accumulate(odo.distance_at(t))
+        gamma_b = np.interp(d - half, d, gamma_b)
+        a_long = np.interp(d - half, d, a_long)
+    c, info = 0.0, {"squat_deg_per_mps2": 0.0, "used": False, "chord_m": half}
     if acc_imu is not None and R_vehicle_from_imu is not None and t.size > 100:
         f = np.asarray(acc_imu, dtype=np.float64)[att.index]
         ok = np.all(np.isfinite(f), axis=1)
@@ -593,11 +614,11 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
                 if abs(np.degrees(c_est)) <= max_squat_deg and rel_se < 0.3:
                     c = c_est
                 info = {"squat_deg_per_mps2": float(-np.degrees(c_est)), "relative_se": rel_se,
-                        "used": c != 0.0, "samples": int(ok.sum())}
+                        "used": c != 0.0, "samples": int(ok.sum()), "chord_m": half}
     info["source"] = "imu" if info["used"] else "none"
     if rel_pitch is not None and t.size > 2:
-        k, sinfo = _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, scan_segment_s,
-                                     _box(t, gamma_b + c * a_long, 5.0), odo.distance_at(t))
+        k, sinfo = _squat_from_scans(t, a_now, rel_pitch, reg_smooth_s, scan_segment_s,
+                                     _box(t, gamma_b + c * a_long, 5.0), odo.distance_at(t), half)
         info = dict(info, imu={q: info[q] for q in ("squat_deg_per_mps2", "relative_se") if q in info},
                     scanner=sinfo)
         if k is not None and abs(np.degrees(k)) <= max_squat_deg and sinfo["relative_se"] < 0.1:
@@ -609,7 +630,7 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
 
 
 def ride_height(att: Attitude, odo, gamma, rel_pitch, *, segment_s: float = 60.0,
-                smooth_s: float = 0.1):
+                smooth_s: float = 0.1, highpass_s: float = 2.0):
     """Height of the reference point above the road under the rear wheels
     (m, at ``att.t``): the body's bounce, which the path does not carry.
 
@@ -618,8 +639,14 @@ def ride_height(att: Attitude, odo, gamma, rel_pitch, *, segment_s: float = 60.0
     elevation minus the path elevation (``gamma``, corrected to the chord's
     middle as in :func:`path_elevation`), so ``h = x_s (theta_scan - theta)``.
     Its mean (mounting offset) is a line per ``segment_s``, taken out: the
-    reference point is on the road on average.  None when the scans do not
-    cover the drive.
+    reference point is on the road on average.  Only the bounce is kept
+    (``h`` minus its triangular low-pass of ``highpass_s``, box twice): the
+    profile scanner sees the road only beyond its blind sector, 2 m and more
+    to either side, and the line through it misses the road under the
+    wheels by the crown or the change of crossfall between them, which
+    moves with the vehicle's place across the road (a lane change), not in
+    the body's second-long bounce.  None when the scans do not cover the
+    drive.
     """
     ts, th, xs = (np.asarray(q, dtype=np.float64) for q in rel_pitch)
     ok = np.isfinite(ts) & np.isfinite(th) & np.isfinite(xs)
@@ -644,6 +671,8 @@ def ride_height(att: Attitude, odo, gamma, rel_pitch, *, segment_s: float = 60.0
     seg = np.minimum((tt // segment_s).astype(np.int64), nseg - 1)
     h = _residual(h, seg, tt)
     h = _box(ts, h, smooth_s)
+    if highpass_s:
+        h = h - _box(ts, _box(ts, h, highpass_s), highpass_s)
     out = np.interp(t, ts, h)
     out[(t < ts[0]) | (t > ts[-1])] = 0.0
     return out

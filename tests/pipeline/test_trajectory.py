@@ -75,9 +75,13 @@ def test_squat_is_not_a_climb():
     v = 10 + ramp(10, 16, 10, 22) + ramp(60, 66, 22, 8) + ramp(90, 95, 8, 20)
     acc = np.gradient(v, dt)
     s = np.concatenate([[0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
-    gamma_path = np.radians(1.5) * np.sin(2 * np.pi * s / 900.0)          # rolling road
+    def grade(s):                                                          # rolling road
+        return np.radians(1.5) * np.sin(2 * np.pi * s / 900.0)
+    gamma_path = grade(s)
     k = np.radians(0.3)                                                    # nose up per m/s^2
-    gamma_body = gamma_path + k * acc + np.radians(0.1) * np.sin(2 * np.pi * 1.4 * tr)
+    # the body rests on both axles (3 m apart): the chord's slope, the
+    # grade half a wheelbase ahead
+    gamma_body = grade(s + 1.5) + k * acc + np.radians(0.1) * np.sin(2 * np.pi * 1.4 * tr)
     z = np.concatenate([[0], np.cumsum(0.5 * (v[1:] * np.sin(gamma_path[1:]) + v[:-1] * np.sin(gamma_path[:-1])) * dt)])
     # body attitude (heading east; pitch positive nose down in the contract's convention)
     rpy = np.column_stack([np.zeros_like(t), -np.degrees(gamma_body), np.zeros_like(t)])
@@ -98,7 +102,8 @@ def test_squat_is_not_a_climb():
     # axle): squat + oscillation, a mounting offset and the body bounce seen
     # as pitch (6 mm / 0.9 m) take over the squat estimate
     ts = t[::5]
-    th = np.interp(ts, t, gamma_body - gamma_path) + np.radians(0.4) \
+    # (against the road's chord from the scanned line to the rear axle)
+    th = np.interp(ts, t, gamma_body - grade(s - 0.45)) + np.radians(0.4) \
         + 0.006 / 0.9 * np.sin(2 * np.pi * 1.7 * (ts - t[0])) + rng.normal(0, np.radians(0.05), ts.size)
     gam2, info2 = path_elevation(att, odo, f_body, np.eye(3), rel_pitch=(ts, th, np.full(ts.size, -0.9)))
     assert info2["source"] == "scanner" and abs(info2["squat_deg_per_mps2"] - 0.3) < 0.01
@@ -109,7 +114,7 @@ def test_squat_is_not_a_climb():
     from arcs.pipeline.trajectory import ride_height
 
     h = 0.006 * np.sin(2 * np.pi * 1.7 * (ts - t[0]) + 0.3)
-    th_h = np.interp(ts, t, gamma_body - gamma_path) + np.radians(0.4) + h / -0.9
+    th_h = np.interp(ts, t, gamma_body - grade(s - 0.45)) + np.radians(0.4) + h / -0.9
     _, info_h = path_elevation(att, odo, f_body, np.eye(3), rel_pitch=(ts, th_h, np.full(ts.size, -0.9)))
     assert info_h["source"] == "scanner"
     est = ride_height(att, odo, gam2, (ts, th_h, np.full(ts.size, -0.9)))
@@ -121,6 +126,37 @@ def test_squat_is_not_a_climb():
     # scans that see no road: the IMU's estimate stays
     _, info3 = path_elevation(att, odo, f_body, np.eye(3), rel_pitch=(ts, np.full(ts.size, np.nan), th))
     assert info3["source"] == "imu" and info3["squat_deg_per_mps2"] == info["squat_deg_per_mps2"]
+
+
+def test_body_on_both_axles_through_a_sag():
+    """On a vertical curve the body's x axis is the chord from the rear wheels
+    to the front ones, the grade half a wheelbase ahead of the reference
+    point: dead reckoning the reference point along it climbs out of a
+    -4 % -> +3.5 % sag L/2 x 7.5 % = 0.11 m too high (3 m wheelbase)."""
+    from arcs.pipeline.trajectory import path_elevation
+
+    dt = 0.004
+    t = np.arange(0, 30, dt) + 1.7e9
+    v = np.full(t.size, 20.0)
+    s = (t - t[0]) * 20.0
+    def grade(s):
+        return np.arctan(np.interp(s, [0.0, 200.0, 300.0, 1e4], [-0.04, -0.04, 0.035, 0.035]))
+    z = np.concatenate([[0], np.cumsum(0.5 * (np.sin(grade(s[1:])) + np.sin(grade(s[:-1]))) * 20.0 * dt)])
+    att = vehicle_attitude(t, np.eye(3), euler_deg=np.column_stack(
+        [np.zeros_like(t), -np.degrees(grade(s + 1.5)), np.zeros_like(t)]))
+    odo = _odo(t, v)
+    assert odo.wheelbase_m == 3.0
+    gam, info = path_elevation(att, odo)
+    assert info["chord_m"] == 1.5
+    tr = dead_reckon(att, odo, t0=t[0], elevation=gam)
+    err = tr.pos[:, 2] - np.interp(tr.t, t, z)
+    # the 1 s smoothing (the body's pitch oscillation) rounds the curve's
+    # ends: 12 mm inside it, back out of it
+    assert np.max(np.abs(err)) < 0.015 and abs(err[-1]) < 0.002
+    # along the body axis (no chord): the sag's grade change times L/2
+    gam0, _ = path_elevation(att, odo, chord_m=0.0)
+    err0 = dead_reckon(att, odo, t0=t[0], elevation=gam0).pos[:, 2] - np.interp(tr.t, t, z)
+    assert 0.10 < err0[-1] < 0.12
 
 
 def test_yaw_rate_from_gyro_any_mounting():
