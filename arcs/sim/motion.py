@@ -14,7 +14,8 @@ the truth trajectory) is sampled from that grid by linear interpolation
 * The reference point (rear-axle centre on the ground at rest) moves on
   the road surface; its heading is the direction of its plan velocity (no
   side slip at the rear axle).  The body is parallel to the local road
-  plane (grade and crossfall under it, through a 50 ms low-pass) plus
+  plane (the crossfall under it and the grade half a wheelbase ahead, the
+  chord from the rear wheels to the front ones; through a 50 ms low-pass) plus
   suspension: pitch and roll
   oscillations, pitch from braking (``-k a``, nose down when braking) and
   roll from lateral acceleration (outwards), both through a 0.1 s low-pass
@@ -177,7 +178,10 @@ def compute_drive(scene: dict, world, t0: float, rng: np.random.Generator,
     py = ra[:, 1] - u * cs
     pz = zc - cf * u
     yaw = th + np.arctan2(-du, 1.0 + u * kap)
-    # local road gradient (plan): grade along T, -cf along the right normal
+    # local road gradient (plan): grade along T, -cf along the right normal;
+    # the body rests on both axles, so its pitch is the chord's from the
+    # rear wheels to the front ones: the grade half a wheelbase ahead
+    gr = road_at_many(world, s + 0.5 * float(v["wheelbase_m"]))[:, 4]
     gx = gr * cs - cf * sn
     gy = gr * sn + cf * cs
     mf = gx * np.cos(yaw) + gy * np.sin(yaw)
