@@ -547,17 +547,22 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
         one (the body axis is the path's).
     rel_pitch : (t_scan (S,), theta (S,), x_s (S,)), optional
         The body's pitch against the road seen by a scanner and the scanned
-        line's x (:func:`scan_relative_pitch`).  When it determines the
-        squat coefficient (relative standard error < 0.1) it replaces the
-        IMU's estimate: the scanner sees the body against the road itself,
-        the IMU's vertical channel only through an integrated, biased
-        accelerometer.  Its mounting offset is fitted out as a line per
-        ``scan_segment_s``.
+        line's x (:func:`scan_relative_pitch`), a second, independent
+        estimate of the squat: the scanner sees the body against the road
+        itself, the IMU's vertical channel only through an integrated,
+        biased accelerometer.  Its mounting offset is fitted out as a line
+        per ``scan_segment_s``.  Two estimates within 2 sigma of each other
+        are averaged with inverse-variance weights, else the better one is
+        taken; the squat applied is that shrunk by its relative standard
+        error ``r``, ``k / (1 + r^2)`` (none at all from a drive without
+        accelerations, which cannot show it).
 
     Returns
     -------
-    gamma : (n,) rad; info : dict (squat_deg_per_mps2, used, samples, source,
-    and ``imu`` / ``scanner`` with each estimate)
+    gamma : (n,) rad; info : dict (squat_deg_per_mps2 the estimate,
+    relative_se, applied_deg_per_mps2, used, samples, source: none | imu |
+    scanner | imu+scanner, chord_m, and ``imu`` / ``scanner`` with each
+    estimate)
     """
     t = att.t
     rot = Rotation.from_quat(att.quat)
@@ -609,22 +614,43 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
                 n_eff = max((t[-1] - t[0]) / (2.0 * reg_smooth_s), 1.0)
                 res = y - c_est * x
                 rel_se = float(np.sqrt(np.sum(res ** 2) / max(c_est ** 2 * sxx, 1e-300) / n_eff))
-                # only a physically plausible, well-determined squat (a drive
-                # without accelerations cannot show it, and then it does not matter)
-                if abs(np.degrees(c_est)) <= max_squat_deg and rel_se < 0.3:
-                    c = c_est
                 info = {"squat_deg_per_mps2": float(-np.degrees(c_est)), "relative_se": rel_se,
-                        "used": c != 0.0, "samples": int(ok.sum()), "chord_m": half}
-    info["source"] = "imu" if info["used"] else "none"
+                        "samples": int(ok.sum())}
+    ests = []           # (squat k rad per m/s^2, its standard error, source)
+    if "relative_se" in info and abs(info["squat_deg_per_mps2"]) <= max_squat_deg:
+        k_i = np.radians(info["squat_deg_per_mps2"])
+        ests.append((k_i, info["relative_se"] * abs(k_i), "imu"))
+    sinfo = None
     if rel_pitch is not None and t.size > 2:
         k, sinfo = _squat_from_scans(t, a_now, rel_pitch, reg_smooth_s, scan_segment_s,
-                                     _box(t, gamma_b + c * a_long, 5.0), odo.distance_at(t), half)
-        info = dict(info, imu={q: info[q] for q in ("squat_deg_per_mps2", "relative_se") if q in info},
-                    scanner=sinfo)
-        if k is not None and abs(np.degrees(k)) <= max_squat_deg and sinfo["relative_se"] < 0.1:
-            c = -k
-            info.update(squat_deg_per_mps2=float(np.degrees(k)), relative_se=sinfo["relative_se"],
-                        used=True, source="scanner")
+                                     _box(t, gamma_b - (ests[0][0] / (1 + info["relative_se"] ** 2) if ests
+                                                        else 0.0) * a_long, 5.0),
+                                     odo.distance_at(t), half)
+        if k is not None and abs(np.degrees(k)) <= max_squat_deg and np.isfinite(sinfo["relative_se"]):
+            ests.append((k, sinfo["relative_se"] * abs(k), "scanner"))
+    out = {"squat_deg_per_mps2": 0.0, "used": False, "source": "none", "chord_m": half}
+    if "samples" in info:
+        out["samples"] = info["samples"]
+    if sinfo is not None:
+        out["imu"] = {q: info[q] for q in ("squat_deg_per_mps2", "relative_se") if "relative_se" in info}
+        out["scanner"] = sinfo
+    if ests:
+        # two independent estimates that agree within 2 sigma: their
+        # inverse-variance mean; else the better determined one
+        if len(ests) == 2 and abs(ests[0][0] - ests[1][0]) <= 2 * np.hypot(ests[0][1], ests[1][1]):
+            w = np.array([1.0 / max(e[1], 1e-12) ** 2 for e in ests])
+            k_hat = float(np.sum(w * [e[0] for e in ests]) / w.sum())
+            se, src = float(1.0 / np.sqrt(w.sum())), "imu+scanner"
+        else:
+            k_hat, se, src = min(ests, key=lambda e: e[1])
+        # shrunk by its own uncertainty (the least-squares weight of an
+        # estimate against none): a drive without accelerations cannot show
+        # the squat, and then it matters as little as it is applied
+        applied = k_hat / (1.0 + (se / max(abs(k_hat), 1e-12)) ** 2)
+        c = -applied
+        out.update(squat_deg_per_mps2=float(np.degrees(k_hat)), relative_se=float(se / max(abs(k_hat), 1e-12)),
+                   applied_deg_per_mps2=float(np.degrees(applied)), used=True, source=src)
+    info = out
     gamma = _box(t, gamma_b + c * a_long, smooth_s)
     return gamma, info
 

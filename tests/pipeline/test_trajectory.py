@@ -106,7 +106,7 @@ def test_squat_is_not_a_climb():
     th = np.interp(ts, t, gamma_body - grade(s - 0.45)) + np.radians(0.4) \
         + 0.006 / 0.9 * np.sin(2 * np.pi * 1.7 * (ts - t[0])) + rng.normal(0, np.radians(0.05), ts.size)
     gam2, info2 = path_elevation(att, odo, f_body, np.eye(3), rel_pitch=(ts, th, np.full(ts.size, -0.9)))
-    assert info2["source"] == "scanner" and abs(info2["squat_deg_per_mps2"] - 0.3) < 0.01
+    assert info2["source"] == "imu+scanner" and abs(info2["squat_deg_per_mps2"] - 0.3) < 0.01
     assert abs(info2["imu"]["squat_deg_per_mps2"] - info["squat_deg_per_mps2"]) < 1e-12
     tr_s = dead_reckon(att, odo, t0=t[0], elevation=gam2)
     assert np.max(np.abs(tr_s.pos[:, 2] - z_true)) < 0.05
@@ -116,7 +116,7 @@ def test_squat_is_not_a_climb():
     h = 0.006 * np.sin(2 * np.pi * 1.7 * (ts - t[0]) + 0.3)
     th_h = np.interp(ts, t, gamma_body - grade(s - 0.45)) + np.radians(0.4) + h / -0.9
     _, info_h = path_elevation(att, odo, f_body, np.eye(3), rel_pitch=(ts, th_h, np.full(ts.size, -0.9)))
-    assert info_h["source"] == "scanner"
+    assert info_h["source"] == "imu+scanner"
     est = ride_height(att, odo, gam2, (ts, th_h, np.full(ts.size, -0.9)))
     inner = (att.t > ts[0] + 5) & (att.t < ts[-1] - 5)
     err = est[inner] - np.interp(att.t[inner], ts, h)
@@ -126,6 +126,15 @@ def test_squat_is_not_a_climb():
     # scans that see no road: the IMU's estimate stays
     _, info3 = path_elevation(att, odo, f_body, np.eye(3), rel_pitch=(ts, np.full(ts.size, np.nan), th))
     assert info3["source"] == "imu" and info3["squat_deg_per_mps2"] == info["squat_deg_per_mps2"]
+    # no accelerometers and a noisy scanner: an estimate a third uncertain
+    # (once thrown away below 0.1) is applied, shrunk by its uncertainty
+    th_n = th + rng.normal(0, np.radians(5.0), ts.size)
+    gam4, info4 = path_elevation(att, odo, rel_pitch=(ts, th_n, np.full(ts.size, -0.9)))
+    assert info4["source"] == "scanner" and 0.15 < info4["relative_se"] < 0.6
+    assert info4["applied_deg_per_mps2"] < info4["squat_deg_per_mps2"]
+    err4 = np.max(np.abs(dead_reckon(att, odo, t0=t[0], elevation=gam4).pos[:, 2] - z_true))
+    err_b = np.max(np.abs(tr_b.pos[:, 2] - z_true))
+    assert err4 < 0.3 * err_b
 
 
 def test_body_on_both_axles_through_a_sag():
