@@ -121,6 +121,14 @@ def test_squat_is_not_a_climb():
     inner = (att.t > ts[0] + 5) & (att.t < ts[-1] - 5)
     err = est[inner] - np.interp(att.t[inner], ts, h)
     assert np.sqrt(np.mean(err ** 2)) < 0.0015             # of a 6 mm bounce
+    # a lane change across a crown: the line through the road beyond the
+    # blind sector drops 10 mm under the wheels over 4 s (70 .. 74 s); the
+    # road under the wheels did not, the bounce is all that is kept
+    x = np.clip((ts - t[0] - 70.0) / 4.0, 0, 1)
+    crown = 0.010 * (3 * x ** 2 - 2 * x ** 3)
+    est_c = ride_height(att, odo, gam2, (ts, th_h + crown / -0.9, np.full(ts.size, -0.9)))
+    err_c = est_c[inner] - np.interp(att.t[inner], ts, h)
+    assert np.sqrt(np.mean(err_c ** 2)) < 0.0015
     tr_h = dead_reckon(att, odo, t0=t[0], elevation=gam2, height=est)
     np.testing.assert_allclose(tr_h.pos[:, 2] - tr_s.pos[:, 2], np.interp(tr_h.t, att.t, est) - est[0], atol=1e-9)
     # scans that see no road: the IMU's estimate stays
