@@ -466,7 +466,7 @@ def _relative_pitch_kernel(r_mm, ca, sa, R, lev, lo, hi, road_gate, min_beams, f
         xs_out[i] = xs
 
 
-def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior, dist):
+def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior, dist, half_chord=0.0):
     """Squat coefficient k (rad per m/s^2, body elevation against the road)
     from the scanners' per-scan body-vs-road pitch (:func:`scan_relative_pitch`).
 
@@ -494,7 +494,7 @@ def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior
     # the IMU-only first estimate; its error is second order)
     d = np.maximum.accumulate(np.asarray(dist, dtype=np.float64))
     d_s = np.interp(ts, t, d)
-    th = th - (np.interp(d_s, d, gamma_prior) - np.interp(d_s + 0.5 * xs, d, gamma_prior))
+    th = th - (np.interp(d_s + half_chord, d, gamma_prior) - np.interp(d_s + 0.5 * xs, d, gamma_prior))
     a_s = np.interp(ts, t, a_long)
     tt = ts - ts[0]
     y, x, tt1 = (_box(ts, _box(ts, q, reg_smooth_s), reg_smooth_s) for q in (th, a_s, tt))
@@ -512,7 +512,8 @@ def _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, segment_s, gamma_prior
 
 def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, lever_imu=None, *,
                    rel_pitch=None, smooth_s: float = 1.0, reg_smooth_s: float = 2.0,
-                   segment_s: float = 10.0, scan_segment_s: float = 60.0, max_squat_deg: float = 2.0):
+                   segment_s: float = 10.0, scan_segment_s: float = 60.0, max_squat_deg: float = 2.0,
+                   chord_m: float | None = None):
     """Elevation angle (rad, + up) of the reference point's path at ``att.t``.
 
     The body x axis is not the direction of travel: the suspension pitches
@@ -520,8 +521,15 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
     braking (squat/dive, a fraction of a degree per m/s^2) and in its own
     oscillation.  Dead reckoning along the body axis turns 0.35 deg of
     squat during a 40 -> 70 km/h acceleration into 0.5 m of false climb.
-    Model: ``gamma_path = gamma_body + c * a_long`` (a_long from the
-    odometer), smoothed over ``smooth_s`` to drop the oscillation.  ``c``
+    And the body rests on both axles: on a vertical curve its x axis is
+    the chord from the rear wheels to the front ones, whose slope is the
+    road's half a wheelbase ahead of the reference point (the rear-axle
+    centre); along it a -4 % -> +3.5 % sag climbs L/2 x 7.5 % = 0.11 m too
+    high.  So the path's slope at travelled distance ``d`` is the body's
+    when the reference point was at ``d - chord_m`` (default half the
+    odometer's wheelbase).  Model: ``gamma_path(d) = gamma_body(d - chord_m)
+    + c * a_long(d - chord_m)`` (a_long from the odometer), smoothed over
+    ``smooth_s`` to drop the oscillation.  ``c``
     comes from the IMU's vertical channel: the vertical velocity integrated
     from the accelerometers minus ``v sin(gamma_body)`` is ``c v a_long``
     plus the integrated accelerometer bias / gravity error, modelled as a
@@ -534,19 +542,27 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
         ``att.index`` of the IMU stream (None: no squat estimate, c = 0).
     R_vehicle_from_imu : (3, 3)
     lever_imu : (3,) IMU lever arm (m, vehicle frame), optional
+    chord_m : float, optional
+        Half the wheelbase (m); default ``odo.wheelbase_m / 2``, 0 without
+        one (the body axis is the path's).
     rel_pitch : (t_scan (S,), theta (S,), x_s (S,)), optional
         The body's pitch against the road seen by a scanner and the scanned
-        line's x (:func:`scan_relative_pitch`).  When it determines the
-        squat coefficient (relative standard error < 0.1) it replaces the
-        IMU's estimate: the scanner sees the body against the road itself,
-        the IMU's vertical channel only through an integrated, biased
-        accelerometer.  Its mounting offset is fitted out as a line per
-        ``scan_segment_s``.
+        line's x (:func:`scan_relative_pitch`), a second, independent
+        estimate of the squat: the scanner sees the body against the road
+        itself, the IMU's vertical channel only through an integrated,
+        biased accelerometer.  Its mounting offset is fitted out as a line
+        per ``scan_segment_s``.  Two estimates within 2 sigma of each other
+        are averaged with inverse-variance weights, else the better one is
+        taken; the squat applied is that shrunk by its relative standard
+        error ``r``, ``k / (1 + r^2)`` (none at all from a drive without
+        accelerations, which cannot show it).
 
     Returns
     -------
-    gamma : (n,) rad; info : dict (squat_deg_per_mps2, used, samples, source,
-    and ``imu`` / ``scanner`` with each estimate)
+    gamma : (n,) rad; info : dict (squat_deg_per_mps2 the estimate,
+    relative_se, applied_deg_per_mps2, used, samples, source: none | imu |
+    scanner | imu+scanner, chord_m, and ``imu`` / ``scanner`` with each
+    estimate)
     """
     t = att.t
     rot = Rotation.from_quat(att.quat)
@@ -554,7 +570,17 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
     gamma_b = np.arcsin(np.clip(xa[:, 2], -1, 1))
     v = odo.speed_at(t)
     a_long = _box(t, np.gradient(v, t), 1.0) if t.size > 2 else np.zeros_like(t)
-    c, info = 0.0, {"squat_deg_per_mps2": 0.0, "used": False}
+    # the body rests on both axles: its x axis is the chord from the rear
+    # wheels to the front ones, the road's slope half a wheelbase ahead of
+    # the reference point; the path's slope here is the body's of when the
+    # reference point was that much behind
+    half = 0.5 * float(getattr(odo, "wheelbase_m", 0.0)) if chord_m is None else float(chord_m)
+    a_now = a_long
+    if half > 0 and t.size > 2:
+        d = np.maximum.accumulate(odo.distance_at(t))
+        gamma_b = np.interp(d - half, d, gamma_b)
+        a_long = np.interp(d - half, d, a_long)
+    c, info = 0.0, {"squat_deg_per_mps2": 0.0, "used": False, "chord_m": half}
     if acc_imu is not None and R_vehicle_from_imu is not None and t.size > 100:
         f = np.asarray(acc_imu, dtype=np.float64)[att.index]
         ok = np.all(np.isfinite(f), axis=1)
@@ -588,28 +614,49 @@ def path_elevation(att: Attitude, odo, acc_imu=None, R_vehicle_from_imu=None, le
                 n_eff = max((t[-1] - t[0]) / (2.0 * reg_smooth_s), 1.0)
                 res = y - c_est * x
                 rel_se = float(np.sqrt(np.sum(res ** 2) / max(c_est ** 2 * sxx, 1e-300) / n_eff))
-                # only a physically plausible, well-determined squat (a drive
-                # without accelerations cannot show it, and then it does not matter)
-                if abs(np.degrees(c_est)) <= max_squat_deg and rel_se < 0.3:
-                    c = c_est
                 info = {"squat_deg_per_mps2": float(-np.degrees(c_est)), "relative_se": rel_se,
-                        "used": c != 0.0, "samples": int(ok.sum())}
-    info["source"] = "imu" if info["used"] else "none"
+                        "samples": int(ok.sum())}
+    ests = []           # (squat k rad per m/s^2, its standard error, source)
+    if "relative_se" in info and abs(info["squat_deg_per_mps2"]) <= max_squat_deg:
+        k_i = np.radians(info["squat_deg_per_mps2"])
+        ests.append((k_i, info["relative_se"] * abs(k_i), "imu"))
+    sinfo = None
     if rel_pitch is not None and t.size > 2:
-        k, sinfo = _squat_from_scans(t, a_long, rel_pitch, reg_smooth_s, scan_segment_s,
-                                     _box(t, gamma_b + c * a_long, 5.0), odo.distance_at(t))
-        info = dict(info, imu={q: info[q] for q in ("squat_deg_per_mps2", "relative_se") if q in info},
-                    scanner=sinfo)
-        if k is not None and abs(np.degrees(k)) <= max_squat_deg and sinfo["relative_se"] < 0.1:
-            c = -k
-            info.update(squat_deg_per_mps2=float(np.degrees(k)), relative_se=sinfo["relative_se"],
-                        used=True, source="scanner")
+        k, sinfo = _squat_from_scans(t, a_now, rel_pitch, reg_smooth_s, scan_segment_s,
+                                     _box(t, gamma_b - (ests[0][0] / (1 + info["relative_se"] ** 2) if ests
+                                                        else 0.0) * a_long, 5.0),
+                                     odo.distance_at(t), half)
+        if k is not None and abs(np.degrees(k)) <= max_squat_deg and np.isfinite(sinfo["relative_se"]):
+            ests.append((k, sinfo["relative_se"] * abs(k), "scanner"))
+    out = {"squat_deg_per_mps2": 0.0, "used": False, "source": "none", "chord_m": half}
+    if "samples" in info:
+        out["samples"] = info["samples"]
+    if sinfo is not None:
+        out["imu"] = {q: info[q] for q in ("squat_deg_per_mps2", "relative_se") if "relative_se" in info}
+        out["scanner"] = sinfo
+    if ests:
+        # two independent estimates that agree within 2 sigma: their
+        # inverse-variance mean; else the better determined one
+        if len(ests) == 2 and abs(ests[0][0] - ests[1][0]) <= 2 * np.hypot(ests[0][1], ests[1][1]):
+            w = np.array([1.0 / max(e[1], 1e-12) ** 2 for e in ests])
+            k_hat = float(np.sum(w * [e[0] for e in ests]) / w.sum())
+            se, src = float(1.0 / np.sqrt(w.sum())), "imu+scanner"
+        else:
+            k_hat, se, src = min(ests, key=lambda e: e[1])
+        # shrunk by its own uncertainty (the least-squares weight of an
+        # estimate against none): a drive without accelerations cannot show
+        # the squat, and then it matters as little as it is applied
+        applied = k_hat / (1.0 + (se / max(abs(k_hat), 1e-12)) ** 2)
+        c = -applied
+        out.update(squat_deg_per_mps2=float(np.degrees(k_hat)), relative_se=float(se / max(abs(k_hat), 1e-12)),
+                   applied_deg_per_mps2=float(np.degrees(applied)), used=True, source=src)
+    info = out
     gamma = _box(t, gamma_b + c * a_long, smooth_s)
     return gamma, info
 
 
 def ride_height(att: Attitude, odo, gamma, rel_pitch, *, segment_s: float = 60.0,
-                smooth_s: float = 0.1):
+                smooth_s: float = 0.1, highpass_s: float = 2.0):
     """Height of the reference point above the road under the rear wheels
     (m, at ``att.t``): the body's bounce, which the path does not carry.
 
@@ -618,8 +665,14 @@ def ride_height(att: Attitude, odo, gamma, rel_pitch, *, segment_s: float = 60.0
     elevation minus the path elevation (``gamma``, corrected to the chord's
     middle as in :func:`path_elevation`), so ``h = x_s (theta_scan - theta)``.
     Its mean (mounting offset) is a line per ``segment_s``, taken out: the
-    reference point is on the road on average.  None when the scans do not
-    cover the drive.
+    reference point is on the road on average.  Only the bounce is kept
+    (``h`` minus its triangular low-pass of ``highpass_s``, box twice): the
+    profile scanner sees the road only beyond its blind sector, 2 m and more
+    to either side, and the line through it misses the road under the
+    wheels by the crown or the change of crossfall between them, which
+    moves with the vehicle's place across the road (a lane change), not in
+    the body's second-long bounce.  None when the scans do not cover the
+    drive.
     """
     ts, th, xs = (np.asarray(q, dtype=np.float64) for q in rel_pitch)
     ok = np.isfinite(ts) & np.isfinite(th) & np.isfinite(xs)
@@ -644,6 +697,8 @@ def ride_height(att: Attitude, odo, gamma, rel_pitch, *, segment_s: float = 60.0
     seg = np.minimum((tt // segment_s).astype(np.int64), nseg - 1)
     h = _residual(h, seg, tt)
     h = _box(ts, h, smooth_s)
+    if highpass_s:
+        h = h - _box(ts, _box(ts, h, highpass_s), highpass_s)
     out = np.interp(t, ts, h)
     out[(t < ts[0]) | (t > ts[-1])] = 0.0
     return out
