@@ -76,8 +76,11 @@ def _synthetic(quick: bool) -> None:
         nb = sy.range_m.size
         print(f"synthetic {label}: {sy.range_m.shape[0]} scans, {n_pts} points, "
               f"{int(sy.mixed.sum())} labelled mixed, {int(big.sum())} > 15 cm")
+        # each synthetic scan is a scene of its own (no along-track neighbours)
+        alone = np.zeros(len(sy.range_m), bool)
         detect_mixed(sy.range_m[:2], sy.rssi[:2], sy.step_rad, cfg, rssi_bits=sy.rssi_bits)
-        m, dt = _timed(detect_mixed, sy.range_m, sy.rssi, sy.step_rad, cfg, rssi_bits=sy.rssi_bits)
+        m, dt = _timed(detect_mixed, sy.range_m, sy.rssi, sy.step_rad, cfg, rssi_bits=sy.rssi_bits,
+                       adjacent=alone)
         print(_row("EKF", bl.precision_recall(m, sy.mixed, big), nb, dt))
         sh, dt = _timed(bl.shadow_filter, sy.range_m, sy.step_rad, **SHADOW)
         print(_row("shadow", bl.precision_recall(sh, sy.mixed, big), nb, dt))

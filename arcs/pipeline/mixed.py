@@ -112,14 +112,16 @@ __all__ = [
     "detect_mixed",
     "gate_implausible",
     "flag_mixed",
+    "scan_adjacency",
 ]
 
 log = logging.getLogger(__name__)
 
-#: Neighbouring scans :func:`flag_mixed` looks at on either side: none, each
-#: scan is filtered on its own.  The orchestrator may therefore filter only
-#: the scans that hold an echo and needs no overlap between its windows.
-SCAN_CONTEXT = 0
+#: Neighbouring scans :func:`flag_mixed` looks at on either side: one (the
+#: along-track rule compares a scan with the scans right before and after
+#: it).  The orchestrator gives it that many extra scans at each end of its
+#: windows, and every scan of the window, with an echo or not.
+SCAN_CONTEXT = 1
 
 #: Reflectivity threshold of the paper, in LMS200 reflectivity units (Sec. II, step 3).
 LMS200_THRESHOLD = 300.0
@@ -232,6 +234,20 @@ class MixedConfig:
     #: next beams outwards lie on that line too, is a surface point (no
     #: depth edge to mix across).  Negative disables.
     surface_sigma: float = 4.0
+    #: the reflectivity excess must also exceed this many robust sigmas
+    #: (1.4826 x MAD) of the reference surfaces' own remission, estimated
+    #: over up to ``rem_noise_beams`` beams of each reference segment: a
+    #: fixed count threshold (9.3 of 8 bits) can lie inside the remission
+    #: noise of a surface.  0 disables.
+    rem_noise_k: float = 4.0
+    rem_noise_beams: int = 16
+    #: mixtures across an edge between two scans (an edge crossing the scan
+    #: direction, e.g. a luminaire's end face), detected against the
+    #: neighbouring scans; needs the RSSI channel.  See _along_track_row.
+    along_track: bool = True
+    #: the return must lie between the two neighbouring scans' surfaces
+    #: within this many ``sigma_m``.
+    along_tol_sigma: float = 3.0
     #: implausible-return gate, each switchable.
     gate_no_echo: bool = True
     gate_range: bool = True
@@ -246,7 +262,8 @@ class MixedConfig:
                 and self.reference_beams >= 1 and self.line_fit_beams >= 0
                 and self.line_min_beams >= 2
                 and 0 <= self.veil_angle_deg < 90 and self.one_sided_factor >= 0
-                and self.plateau_rel >= 0
+                and self.plateau_rel >= 0 and self.rem_noise_k >= 0
+                and self.rem_noise_beams >= 1 and self.along_tol_sigma >= 0
                 and 0 <= self.min_range_m < self.max_range_m):
             raise ConfigError(f"mixed-pixel configuration out of range: {self}")
         if self.reflectivity_threshold is not None and not self.reflectivity_threshold >= 0:
@@ -590,8 +607,8 @@ def _on_surface(r, seg, s, lb, rb, b, step, tol):
 @njit(cache=True, nogil=True)
 def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_min,
                   fp_exit, fp_div, fp_factor, tan_veil, n_ref, n_fit, n_fit_min, front_margin,
-                  one_sided, plateau_rel, surf_k, sigma, short, cand, mixed, left, right, cnt,
-                  rsum, rfirst, rlast, plateau):
+                  one_sided, plateau_rel, surf_k, sigma, rem_k, n_noise, short, cand, mixed, left,
+                  right, cnt, rsum, rfirst, rlast, plateau, buf):
     """Sub-footprint segments, candidate window and reflectivity test, scan ``s``.
 
     See :func:`detect_mixed`.  Process lengths and mean ranges, then for
@@ -773,9 +790,20 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
             continue
         cand[s, b] = True
         if has_rem:
+            # the excess must also stand out of the reference surfaces' own
+            # remission noise (rem_k robust sigmas of their beams)
+            t = thr
+            if rem_k > 0.0:
+                k = 0
+                if seg_l:
+                    k = _spread_side(rem, seg, s, lb, -1, n_noise, buf, k)
+                if seg_r:
+                    k = _spread_side(rem, seg, s, rb, 1, n_noise, buf, k)
+                t = max(t, rem_k * _robust_sigma(buf, k))
             # one side only (scan border, no-echo gap): less evidence, so a
             # stronger reflectivity signature is required
-            t = thr if (has_l and has_r) else thr * one_sided
+            if not (has_l and has_r):
+                t *= one_sided
             ok = True
             if has_l and not rem[s, b] - rem_l > t:
                 ok = False
@@ -787,12 +815,165 @@ def _classify_row(r, rem, has_rem, seg, s, st, dmin, dmax, thr, min_seg, window_
 
 
 @njit(cache=True, nogil=True)
+def _spread_side(rem, seg, s, b0, direction, n, buf, k):
+    """Append to ``buf[k:]`` the absolute differences of consecutive beams
+    among up to ``n`` beams of b0's segment (from b0 outwards); returns the
+    new count.  Differences of neighbours on one surface hold its remission
+    noise, not its slow changes with incidence and range."""
+    p = seg[s, b0]
+    m = 1
+    b = b0 + direction
+    n_beams = rem.shape[1]
+    while m < n and 0 <= b < n_beams and seg[s, b] == p:
+        buf[k] = abs(rem[s, b] - rem[s, b - direction])
+        k += 1
+        m += 1
+        b += direction
+    return k
+
+
+@njit(cache=True, nogil=True)
+def _robust_sigma(buf, k):
+    """Remission noise (1 sigma of one beam) from ``k`` absolute differences
+    of neighbouring beams in ``buf``: their mean without those beyond 4
+    times the median (an edge, a paint line, a mixed beam), times
+    sqrt(pi / 2) / sqrt(2).  0 with fewer than 4 differences (no estimate)."""
+    if k < 4:
+        return 0.0
+    lim = 4.0 * np.median(buf[:k])
+    t = 0.0
+    m = 0
+    for i in range(k):
+        if buf[i] <= lim:
+            t += buf[i]
+            m += 1
+    return 1.2533141373155 * (t / m) / 1.4142135623730951
+
+
+#: half widths, beams, of the windows the along-track rule compares: a
+#: front is looked for within b-2..b+2 of the neighbouring scan (a
+#: footprint at a corner reaches the next beam's surface), nearer than the
+#: other neighbouring scan throughout b-2..b+2 (a depth edge, not a grazing
+#: surface shifted by a fraction of a beam); the background's remission is
+#: the median over b-1..b+1; the noise is estimated over b-5..b+5.
+_ALONG_FRONT = 2
+_ALONG_BACK = 1
+_ALONG_NOISE_HALF = 8
+
+
+@njit(cache=True, nogil=True)
+def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf, vals, cand,
+                     amix):
+    """Mixtures across a depth edge between scan ``s`` and a neighbouring
+    scan (both neighbours ``s - 1``, ``s + 1`` directly adjacent).
+
+    An edge that crosses the scan direction (a luminaire's end face) lies
+    between two scans; a footprint reaching over it mixes the two surfaces,
+    and in the scan itself the return continues its neighbours' geometry,
+    so the segmentation cannot see it.  Across the scans the two surfaces
+    are seen whole: beam ``b`` is a candidate when one neighbouring scan
+    (the front) has a beam within b-2..b+2 nearer by ``dmin`` than the
+    other (the background) at all of b-2..b+2, the two within ``dmax``,
+    and its own range lies between them (within ``tol``).  It is a mixed
+    pixel when its reflectivity exceeds both surfaces' (the medians of the
+    front's beams and of the background at b-1..b+1, beams ``inscan``
+    flagged left out) by the threshold and by ``rem_k`` sigmas of their
+    remission noise (Ye Sec. II, step 3).
+    """
+    n_beams = r.shape[1]
+    hf = _ALONG_FRONT
+    hb = _ALONG_BACK
+    hn = _ALONG_NOISE_HALF
+    hw = 2 * _ALONG_FRONT
+    for b in range(hf, n_beams - hf):
+        if not valid[s, b] or inscan[s, b]:
+            continue
+        ok = True
+        f_p = np.inf                    # nearest beam of each scan within b-2..b+2
+        f_n = np.inf
+        for j in range(b - hf, b + hf + 1):
+            if not (valid[s - 1, j] and valid[s + 1, j]):
+                ok = False
+                break
+            f_p = min(f_p, r[s - 1, j])
+            f_n = min(f_n, r[s + 1, j])
+        if not ok:
+            continue
+        # ... and within b-4..b+4: a background must be farther than the
+        # front throughout, so a profile shifted by up to two beams (a
+        # grazing road seen from a scanner that rolled or bounced between
+        # the scans) is no depth edge
+        w_p = f_p
+        w_n = f_n
+        for j in range(max(0, b - hw), min(n_beams, b + hw + 1)):
+            if valid[s - 1, j]:
+                w_p = min(w_p, r[s - 1, j])
+            if valid[s + 1, j]:
+                w_n = min(w_n, r[s + 1, j])
+        if f_p < w_n - dmin:            # previous scan in front
+            sf = s - 1
+            sb = s + 1
+            b_lo = w_n
+        elif f_n < w_p - dmin:          # next scan in front
+            sf = s + 1
+            sb = s - 1
+            b_lo = w_p
+        else:
+            continue
+        b_hi = -np.inf
+        for j in range(b - hb, b + hb + 1):
+            b_hi = max(b_hi, r[sb, j])
+        f_lo = min(f_p, f_n)
+        r0 = r[s, b]
+        if b_hi - f_lo > dmax or not (f_lo - tol <= r0 <= b_hi + tol):
+            continue
+        cand[s, b] = True
+        # the front's remission: its beams in front of the background, the
+        # clean ones (a front beam beside an edge in its own scan is often
+        # a bright mixture itself), else all of them
+        m = 0
+        for j in range(b - hf, b + hf + 1):
+            if r[sf, j] < b_lo - dmin and not inscan[sf, j]:
+                vals[m] = rem[sf, j]
+                m += 1
+        if m == 0:
+            for j in range(b - hf, b + hf + 1):
+                if r[sf, j] < b_lo - dmin:
+                    vals[m] = rem[sf, j]
+                    m += 1
+        rem_f = np.median(vals[:m])
+        m = 0
+        for j in range(b - hb, b + hb + 1):
+            if not inscan[sb, j]:
+                vals[m] = rem[sb, j]
+                m += 1
+        if m == 0:
+            for j in range(b - hb, b + hb + 1):
+                vals[m] = rem[sb, j]
+                m += 1
+        rem_b = np.median(vals[:m])
+        t = thr
+        if rem_k > 0.0:
+            k = 0
+            for sn in (sf, sb):
+                for j in range(max(1, b - hn), min(n_beams, b + hn + 1)):
+                    if valid[sn, j] and valid[sn, j - 1]:
+                        buf[k] = abs(rem[sn, j] - rem[sn, j - 1])
+                        k += 1
+            t = max(t, rem_k * _robust_sigma(buf, k))
+        if rem[s, b] - max(rem_f, rem_b) > t:
+            amix[s, b] = True
+
+
+@njit(cache=True, nogil=True)
 def _detect_kernel(r, valid, rem, has_rem, cosd, step, sigma2, q2, gate, min_seg, dmin, dmax,
                    thr, window_min, fp_exit, fp_div, fp_factor, tan_veil, n_ref, n_fit,
-                   n_fit_min, front_margin, one_sided, plateau_rel, surf_k, sigma, seg, isolated,
-                   zeta, short, cand, mixed):
-    """Segmentation (four scans at a time) and classification (one at a time)."""
+                   n_fit_min, front_margin, one_sided, plateau_rel, surf_k, sigma, rem_k, n_noise,
+                   along, adjacent, along_tol, seg, isolated, zeta, short, cand, mixed):
+    """Segmentation (four scans at a time), classification (one at a time),
+    then the along-track pass over the scans with a neighbour on each side."""
     n_beams = r.shape[1]
+    buf = np.empty(max(2 * n_noise, 4 * _ALONG_NOISE_HALF + 2), np.float64)
     counts = np.zeros(n_beams + 1, np.int64)
     left = np.empty(n_beams, np.int64)
     right = np.empty(n_beams, np.int64)
@@ -836,9 +1017,20 @@ def _detect_kernel(r, valid, rem, has_rem, cosd, step, sigma2, q2, gate, min_seg
             t = batch[k]
             _classify_row(r, rem, has_rem, seg, t, step[t], dmin, dmax, thr, min_seg, window_min,
                           fp_exit, fp_div, fp_factor, tan_veil, n_ref, n_fit, n_fit_min,
-                          front_margin, one_sided, plateau_rel, surf_k, sigma, short, cand, mixed,
-                          left, right, counts, rsum, rfirst, rlast, plateau)
+                          front_margin, one_sided, plateau_rel, surf_k, sigma, rem_k, n_noise, short,
+                          cand, mixed, left, right, counts, rsum, rfirst, rlast, plateau, buf)
         nbat = 0
+    if along and has_rem and S >= 3:
+        vals = np.empty(2 * _ALONG_FRONT + 1, np.float64)
+        amix = np.zeros(r.shape, np.bool_)
+        for s in range(1, S - 1):
+            if adjacent[s] and adjacent[s + 1]:
+                _along_track_row(r, valid, rem, mixed, s, dmin, dmax, along_tol, thr, rem_k, buf,
+                                 vals, cand, amix)
+        for s in range(S):
+            for b in range(n_beams):
+                if amix[s, b]:
+                    mixed[s, b] = True
 
 
 def _steps(step_rad, n_scans: int) -> np.ndarray:
@@ -892,7 +1084,7 @@ def ekf_segment(range_m, step_rad, config: MixedConfig, valid=None):
 
 
 def detect_mixed(range_m, remission, step_rad, config: MixedConfig, valid=None,
-                 rssi_bits: int = 8, return_candidates: bool = False):
+                 rssi_bits: int = 8, return_candidates: bool = False, adjacent=None):
     """Mixed pixels of a stream (Ye, Sec. II procedure, steps 1-3).
 
     Parameters
@@ -911,6 +1103,11 @@ def detect_mixed(range_m, remission, step_rad, config: MixedConfig, valid=None,
         Bit depth of the RSSI channel, for the default threshold.
     return_candidates : bool
         Also return the candidate mask (step 2).
+    adjacent : bool[S], optional
+        ``adjacent[s]``: row ``s`` is the scan right after row ``s - 1`` (same
+        angular grid, no scan lost between them); the along-track rule
+        compares a scan only with adjacent ones.  Default: every row follows
+        the one before it.
 
     Returns
     -------
@@ -939,6 +1136,14 @@ def detect_mixed(range_m, remission, step_rad, config: MixedConfig, valid=None,
     if thr is None:
         thr = default_threshold(rssi_bits)
     shape = r.shape
+    if adjacent is None:
+        adj = np.ones(shape[0], np.bool_)
+    else:
+        adj = np.ascontiguousarray(adjacent, dtype=np.bool_)
+        if adj.shape != (shape[0],):
+            raise ValueError(f"adjacent must have shape ({shape[0]},), found {adj.shape}")
+    if shape[0]:
+        adj[0] = False
     seg = np.empty(shape, np.int32)
     iso = np.empty(shape, np.bool_)
     zeta = np.empty(shape, np.float64)
@@ -955,8 +1160,10 @@ def detect_mixed(range_m, remission, step_rad, config: MixedConfig, valid=None,
                    int(config.line_min_beams), float(config.front_margin_sigma * config.sigma_m
                          if config.front_margin_sigma >= 0 else -1.0),
                    float(config.one_sided_factor), float(config.plateau_rel),
-                   float(config.surface_sigma), float(config.sigma_m), seg, iso, zeta,
-                   short, cand, mixed)
+                   float(config.surface_sigma), float(config.sigma_m),
+                   float(config.rem_noise_k), int(config.rem_noise_beams),
+                   bool(config.along_track), adj, float(config.along_tol_sigma * config.sigma_m),
+                   seg, iso, zeta, short, cand, mixed)
     return (mixed, cand) if return_candidates else mixed
 
 
@@ -1096,7 +1303,30 @@ def flag_mixed(scanset, sensor_cfg=None, options=None, config: MixedConfig | Non
         log.warning("%s: no RSSI channel; mixed pixels detected from range only",
                     getattr(scanset, "sensor", "?"))
     return detect_mixed(r_m, rssi, step, cfg, valid=valid,
-                        rssi_bits=int(getattr(scanset, "rssi_bits", 8) or 8))
+                        rssi_bits=int(getattr(scanset, "rssi_bits", 8) or 8),
+                        adjacent=scan_adjacency(scanset))
+
+
+def scan_adjacency(scanset) -> np.ndarray:
+    """bool[S]: row ``s`` is the scan right after row ``s - 1``.
+
+    From the scanner's own scan counter (a telegram lost in between makes
+    it step by 2) and the angular grid (start angle and step unchanged);
+    without a ``scan_counter`` the rows are taken as consecutive scans.
+    Row 0 has no predecessor.
+    """
+    n = np.asarray(scanset.ranges_mm).shape[0]
+    adj = np.ones(n, bool)
+    cnt = getattr(scanset, "scan_counter", None)
+    if cnt is not None and len(cnt) == n:
+        adj[1:] = np.diff(np.asarray(cnt, dtype=np.int64)) == 1
+    for name in ("start_angle_deg", "step_deg"):
+        a = getattr(scanset, name, None)
+        if a is not None and np.ndim(a) == 1 and len(a) == n:
+            adj[1:] &= np.asarray(a)[1:] == np.asarray(a)[:-1]
+    if n:
+        adj[0] = False
+    return adj
 
 
 @njit(cache=True, nogil=True)

@@ -379,7 +379,10 @@ def test_synthetic_edges_beat_shadow_filter(role):
                                      sigma_m=0.003, rssi_bits=16, wall_m=(1.0, 3.0),
                                      gap_m=(0.03, 1.2), footprint=fp)
         cfg = config_for("detail", {"footprint_exit_m": fp[0], "footprint_div_rad": fp[1]})
-    m = detect_mixed(sy.range_m, sy.rssi, sy.step_rad, cfg, rssi_bits=sy.rssi_bits)
+    # each synthetic scan is a scene of its own, not the next scan of a drive
+    alone = np.zeros(len(sy.range_m), bool)
+    m = detect_mixed(sy.range_m, sy.rssi, sy.step_rad, cfg, rssi_bits=sy.rssi_bits,
+                     adjacent=alone)
     big = sy.mixed & (sy.error_m > 0.15)
     ours = bl.precision_recall(m, sy.mixed, big)
     shadow = bl.precision_recall(bl.shadow_filter(sy.range_m, sy.step_rad), sy.mixed, big)
@@ -655,15 +658,17 @@ def test_gate_implausible_is_the_three_gates_beam_by_beam():
     assert not bad[np.isfinite(r) & (r * 1e-3 >= 0.05) & (r * 1e-3 <= 80.0)].any()
 
 
-def test_flag_mixed_filters_each_scan_on_its_own(sim_session):
-    """SCAN_CONTEXT = 0: the mask of a scan does not depend on the other scans
-    given with it, so the orchestrator may leave out the scans without an
-    echo; a precomputed gate gives the same mask."""
+def test_flag_mixed_needs_one_scan_of_context(sim_session):
+    """SCAN_CONTEXT = 1: the mask of a scan depends on itself and the scans
+    right before and after it only (the orchestrator gives one extra scan
+    at each end of its windows); a scan whose neighbours are not the next
+    scans of the stream (scan counter) is filtered on its own; a
+    precomputed gate gives the same mask."""
     from arcs.io.sick import read_sick
     from arcs.pipeline import mixed
     from arcs.session import load_session
 
-    assert mixed.SCAN_CONTEXT == 0
+    assert mixed.SCAN_CONTEXT == 1
     sess = load_session(sim_session)
     rng = np.random.default_rng(2)
     for sensor in sess.by_kind("sick-lmdscandata"):
@@ -673,10 +678,25 @@ def test_flag_mixed_filters_each_scan_on_its_own(sim_session):
         assert whole.any()
         bad = gate_implausible(ss, cfg)
         np.testing.assert_array_equal(flag_mixed(ss, cfg, implausible=bad), whole)
+
+        def rows_of(rows, ss=ss):
+            return SimpleNamespace(sensor=ss.sensor, ranges_mm=ss.ranges_mm[rows],
+                                   rssi=ss.rssi[rows], rssi_bits=ss.rssi_bits,
+                                   step_deg=ss.step_deg[rows], scan_counter=ss.scan_counter[rows])
+
+        for _ in range(3):
+            a = int(rng.integers(0, len(ss) - 40))
+            b = a + int(rng.integers(3, 40))
+            part = flag_mixed(rows_of(np.arange(a, b)), cfg)
+            np.testing.assert_array_equal(part[1:-1], whole[a + 1:b - 1])
+        # scans without their neighbours: what the scan alone gives
         rows = np.flatnonzero(rng.random(len(ss)) < 0.4)
-        sub = SimpleNamespace(sensor=ss.sensor, ranges_mm=ss.ranges_mm[rows], rssi=ss.rssi[rows],
-                              rssi_bits=ss.rssi_bits, step_deg=ss.step_deg[rows])
-        np.testing.assert_array_equal(flag_mixed(sub, cfg), whole[rows])
+        alone = mixed._resolve(cfg, {"mixed_config": {"along_track": False}})
+        sub = rows_of(rows)
+        lone = np.ones(len(rows), bool)
+        lone[1:-1] = (np.diff(rows)[:-1] > 1) | (np.diff(rows)[1:] > 1)
+        np.testing.assert_array_equal(flag_mixed(sub, cfg)[lone],
+                                      flag_mixed(sub, config=alone)[lone])
         # scans with no beam to filter are skipped and flag nothing
         empty = SimpleNamespace(sensor=ss.sensor, ranges_mm=np.zeros((3, ss.ranges_mm.shape[1])),
                                 rssi=np.zeros((3, ss.ranges_mm.shape[1]), np.float32),
