@@ -704,3 +704,111 @@ def test_flag_mixed_needs_one_scan_of_context(sim_session):
         m, cand = detect_mixed(empty.ranges_mm, empty.rssi, np.radians(empty.step_deg),
                                config_for(cfg.role), return_candidates=True)
         assert not m.any() and not cand.any()
+
+
+# ------------------------------------------- mixtures between scans (tunnel)
+
+def _tunnel_wall_scans(rng, n_scans=9, rem_wall=90.0, rem_noise=0.08):
+    """Scans of a tunnel wall 2.8 m from an LMS111-like profiler, seen
+    obliquely (ranges 2.8 .. 3.9 m), range noise 12 mm, remission with 8 %
+    noise (as in the independent simulator's 8-bit channel: ~7 counts at 90)."""
+    r_w, _ = wall(d=2.8, psi=math.pi / 2 + 0.3)
+    r = np.tile(r_w, (n_scans, 1)) + rng.normal(0, 0.012, (n_scans, r_w.size))
+    rem = rem_wall * (1 + rem_noise * rng.standard_normal(r.shape))
+    return r_w, r, rem
+
+
+def test_luminaire_end_between_scans_is_mixed():
+    # a luminaire (beams 80..100, 0.3 m in front of the wall, a little
+    # darker) is seen whole by scans 4 and 5; its end face lies between
+    # scans 3 and 4, inside scan 3's footprints: scan 3 returns mixtures,
+    # 1/16 .. 6/16 of each footprint on the luminaire, twice as bright as
+    # either surface (the independent simulator's tunnel-3).  In scan 3 the
+    # run continues the wall's geometry within a few cm: the segmentation
+    # sees no edge, the scans before and after it do
+    rng = np.random.default_rng(4)
+    r_w, r, rem = _tunnel_wall_scans(rng)
+    lum = slice(80, 101)
+    r[4:6, lum] -= 0.30
+    rem[4:6, lum] *= 0.9
+    w_f = rng.integers(1, 7, size=21) / 16.0
+    r[3, lum] = r_w[lum] - w_f * 0.30 + rng.normal(0, 0.012, 21)
+    rem[3, lum] = 180.0 * (1 + 0.08 * rng.standard_normal(21))
+    truth = np.zeros(r.shape, bool)
+    truth[3, lum] = True
+    cfg = config_for("profile")
+    m = detect_mixed(r, rem, STEP, cfg)
+    assert m[3, lum].sum() >= 19
+    assert not m[~truth].any()
+    # what the filter found before: an in-scan edge only
+    old = detect_mixed(r, rem, STEP, config_for("profile", {"along_track": False}))
+    assert old[3, lum].sum() <= 3
+    # the scans are compared only when they are consecutive (no telegram
+    # lost between them), and only with the remission channel
+    gap = np.ones(len(r), bool)
+    gap[4] = False
+    assert not detect_mixed(r, rem, STEP, cfg, adjacent=gap)[3].any()
+    assert detect_mixed(r, None, STEP, cfg)[3, lum].sum() <= 3
+    # the same run, not brighter than the wall: a surface point, kept
+    rem[3, lum] = 90.0 * (1 + 0.08 * rng.standard_normal(21))
+    assert not detect_mixed(r, rem, STEP, cfg)[3].any()
+
+
+def test_hanging_poles_seen_by_one_scan_are_kept():
+    # an APB's hanging poles, 8 cm along the road, in front of a tunnel
+    # ceiling: scan 4 hits three of them (bright ones too), its neighbours
+    # see the ceiling.  A pole is nearer than both neighbouring scans, not
+    # between them: no along-track mixture; the ceiling beams beside it in
+    # scans 3 and 5 are no brighter than the ceiling
+    rng = np.random.default_rng(5)
+    r_w, r, rem = _tunnel_wall_scans(rng)
+    for a, e in ((40, 60.0), (90, 200.0), (140, 250.0)):
+        r[4, a:a + 3] = r_w[a:a + 3] - 0.6
+        rem[4, a:a + 3] = e
+    assert not detect_mixed(r, rem, STEP, config_for("profile")).any()
+
+
+def test_grazing_road_moving_between_scans_is_no_depth_edge():
+    # the road at grazing incidence from a scanner that rises 1 cm per scan
+    # (a bump): consecutive scans' road ranges differ by up to 8 cm, a
+    # shift of the profile by a fraction of a beam, not a depth edge.  A
+    # transverse stripe (a stop line) makes one scan bright
+    rng = np.random.default_rng(6)
+    phi = np.radians(-165) + np.arange(71) * STEP
+    h = 2.3 + 0.01 * np.arange(9)
+    r = -h[:, None] / np.sin(phi)[None, :] + rng.normal(0, 0.016, (9, 71))
+    rem = 16.0 + rng.normal(0, 2, r.shape)
+    rem[4] = 92.0 + rng.normal(0, 4, 71)
+    assert not detect_mixed(r, rem, STEP, config_for("profile")).any()
+    # compared over b-2..b+2 only, the shifted profile would look like one
+    narrow = np.abs(r[3, 2:-2] - r[5, 2:-2]) > 0.06
+    assert narrow.any()
+
+
+def test_reflectivity_excess_within_the_remission_noise_is_not_mixed():
+    # a wall at 3.0 m with a recess 0.3 m deep from beam 91 on; beam 90
+    # between them (a candidate by its range).  Remission 90 with 8 % noise
+    # (~7 counts): 18 counts brighter is 2.5 sigma, inside the noise; the
+    # fixed 8-bit threshold (9.3 counts) alone takes most such beams
+    rng = np.random.default_rng(7)
+    n = 300
+    r_w, _ = wall(d=3.0)
+    r = np.tile(r_w, (n, 1))
+    r[:, 91:] += 0.3
+    r[:, 90] += 0.15
+    r += rng.normal(0, 0.012, r.shape)
+    rem = 90.0 * (1 + 0.08 * rng.standard_normal(r.shape))
+    alone = np.zeros(n, bool)              # independent scans
+    cfg = config_for("profile")
+    fixed = config_for("profile", {"rem_noise_k": 0.0})
+    rem[:, 90] = 108.0
+    m, cand = detect_mixed(r, rem, STEP, cfg, adjacent=alone, return_candidates=True)
+    c = cand[:, 90]
+    assert c.mean() > 0.9                  # (the rest: the segmentation kept it)
+    assert detect_mixed(r, rem, STEP, fixed, adjacent=alone)[c, 90].mean() > 0.5
+    assert m[c, 90].mean() < 0.05
+    # twice as bright: a mixed pixel still
+    rem[:, 90] = 180.0
+    m = detect_mixed(r, rem, STEP, cfg, adjacent=alone)
+    assert m[c, 90].all()
+    assert not np.delete(m, 90, axis=1).any()
