@@ -862,8 +862,8 @@ _ALONG_NOISE_HALF = 8
 
 
 @njit(cache=True, nogil=True)
-def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf, vals, cand,
-                     amix):
+def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf, vals, rng_f,
+                     cand, amix):
     """Mixtures across a depth edge between scan ``s`` and a neighbouring
     scan (both neighbours ``s - 1``, ``s + 1`` directly adjacent).
 
@@ -928,20 +928,30 @@ def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf,
         if b_hi - f_lo > dmax or not (f_lo - tol <= r0 <= b_hi + tol):
             continue
         cand[s, b] = True
-        # the front's remission: its beams in front of the background, the
-        # clean ones (a front beam beside an edge in its own scan is often
-        # a bright mixture itself), else all of them
+        # the front's range and remission: the medians of its beams in front
+        # of the background, of the clean ones (a front beam beside an edge
+        # in its own scan is often a bright mixture itself), else of all
         m = 0
         for j in range(b - hf, b + hf + 1):
             if r[sf, j] < b_lo - dmin and not inscan[sf, j]:
                 vals[m] = rem[sf, j]
+                rng_f[m] = r[sf, j]
                 m += 1
         if m == 0:
             for j in range(b - hf, b + hf + 1):
                 if r[sf, j] < b_lo - dmin:
                     vals[m] = rem[sf, j]
+                    rng_f[m] = r[sf, j]
                     m += 1
         rem_f = np.median(vals[:m])
+        if r0 < np.median(rng_f[:m]) + dmin:
+            # a return within dmin of the front (mostly on it) must also be
+            # brighter than each front beam within its footprint's reach: a
+            # front whose bright part moved by a beam between the scans (an
+            # oblique edge of a light strip) is as bright as that part there
+            for j in range(b - 1, b + 2):
+                if r[sf, j] < b_lo - dmin and not inscan[sf, j]:
+                    rem_f = max(rem_f, rem[sf, j])
         m = 0
         for j in range(b - hb, b + hb + 1):
             if not inscan[sb, j]:
@@ -1022,11 +1032,12 @@ def _detect_kernel(r, valid, rem, has_rem, cosd, step, sigma2, q2, gate, min_seg
         nbat = 0
     if along and has_rem and S >= 3:
         vals = np.empty(2 * _ALONG_FRONT + 1, np.float64)
+        rng_f = np.empty(2 * _ALONG_FRONT + 1, np.float64)
         amix = np.zeros(r.shape, np.bool_)
         for s in range(1, S - 1):
             if adjacent[s] and adjacent[s + 1]:
                 _along_track_row(r, valid, rem, mixed, s, dmin, dmax, along_tol, thr, rem_k, buf,
-                                 vals, cand, amix)
+                                 vals, rng_f, cand, amix)
         for s in range(S):
             for b in range(n_beams):
                 if amix[s, b]:

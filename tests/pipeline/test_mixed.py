@@ -812,3 +812,17 @@ def test_reflectivity_excess_within_the_remission_noise_is_not_mixed():
     m = detect_mixed(r, rem, STEP, cfg, adjacent=alone)
     assert m[c, 90].all()
     assert not np.delete(m, 90, axis=1).any()
+
+
+def test_bright_strip_on_a_front_moving_by_a_beam_is_kept():
+    # the first scan under a ceiling 0.25 m below the wall seen before it,
+    # a light strip on the ceiling whose oblique edge moves by one beam per
+    # scan: beam 100 of scan 4 is bright, beam 100 of scan 5 is not yet.  It
+    # lies on the front (within dmin of it), not between the surfaces
+    rng = np.random.default_rng(8)
+    r_w, r, rem = _tunnel_wall_scans(rng)
+    r[4:] -= 0.25
+    for s in range(4, len(r)):
+        rem[s, 100 + (s - 4):] = 200.0 * (1 + 0.08 * rng.standard_normal(r.shape[1] - 100 - (s - 4)))
+    m, cand = detect_mixed(r, rem, STEP, config_for("profile"), return_candidates=True)
+    assert not m.any()
