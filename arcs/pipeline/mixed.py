@@ -85,6 +85,30 @@ Implementation choices beyond the paper (each a :class:`MixedConfig` field):
 - The candidate window is tested against segment references only; an
   immediate-neighbour reference counts for the reflectivity test and the
   in-front rule.
+- The reflectivity excess must also exceed ``rem_noise_k`` (4) sigmas of
+  the reference surfaces' own remission noise, estimated from the
+  differences of neighbouring beams on their segments: the paper's count
+  threshold scaled to an 8-bit channel (9.3 counts) lies inside the noise
+  of a surface returning ~90 counts with 8 % noise (~7 counts), and such
+  beams beside a depth edge were flagged (tunnel-3: 13 false positives,
+  their excess 10-42 counts).
+- *Along-track mixtures* (``along_track``, needs the RSSI channel and the
+  scans right before and after, :data:`SCAN_CONTEXT` = 1).  An edge that
+  crosses the scan direction, e.g. the end face of a luminaire on a tunnel
+  wall, lies between two scans; a footprint reaching over it returns a
+  mixture whose range continues its own scan's geometry (often within a
+  few cm of the background), so the segmentation cannot see it.  The
+  neighbouring scans see both surfaces whole: one has a beam within
+  b-2..b+2 nearer by ``dmin`` than the other throughout b-4..b+4 (a depth
+  edge, not a grazing road that moved by a fraction of a beam between the
+  scans); the return lies between them (``along_tol_sigma``), at least
+  ``dmin`` behind the front or brighter than each front beam within its
+  footprint's reach; it is a mixed pixel when it is brighter than both
+  surfaces (medians of their clean beams) by the threshold and 4 noise
+  sigmas.  Scans are neighbours only when the scanner's scan counter steps
+  by one (:func:`scan_adjacency`).  tunnel-3: 54 of the 55 mixed pixels
+  over 15 cm the in-scan rules missed had such a front in a neighbouring
+  scan.
 - A beam where the line model has no forward intersection
   (``2 x2 cos(delta) - x1 <= 0``) breaks the process (``zeta = inf``).
 - Beams flagged implausible are excluded from the EKF: they end the
