@@ -886,6 +886,21 @@ _ALONG_NOISE_HALF = 8
 
 
 @njit(cache=True, nogil=True)
+def _small_median(a, m):
+    """Median of ``a[:m]`` (m >= 1), sorting it in place (insertion sort:
+    a handful of values, no allocation)."""
+    for i in range(1, m):
+        v = a[i]
+        j = i - 1
+        while j >= 0 and a[j] > v:
+            a[j + 1] = a[j]
+            j -= 1
+        a[j + 1] = v
+    h = m // 2
+    return a[h] if m % 2 else 0.5 * (a[h - 1] + a[h])
+
+
+@njit(cache=True, nogil=True)
 def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf, vals, rng_f,
                      cand, amix):
     """Mixtures across a depth edge between scan ``s`` and a neighbouring
@@ -921,7 +936,7 @@ def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf,
                 break
             f_p = min(f_p, r[s - 1, j])
             f_n = min(f_n, r[s + 1, j])
-        if not ok:
+        if not ok or abs(f_p - f_n) <= dmin:
             continue
         # ... and within b-4..b+4: a background must be farther than the
         # front throughout, so a profile shifted by up to two beams (a
@@ -967,8 +982,8 @@ def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf,
                     vals[m] = rem[sf, j]
                     rng_f[m] = r[sf, j]
                     m += 1
-        rem_f = np.median(vals[:m])
-        if r0 < np.median(rng_f[:m]) + dmin:
+        rem_f = _small_median(vals, m)
+        if r0 < _small_median(rng_f, m) + dmin:
             # a return within dmin of the front (mostly on it) must also be
             # brighter than each front beam within its footprint's reach: a
             # front whose bright part moved by a beam between the scans (an
@@ -985,7 +1000,10 @@ def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf,
             for j in range(b - hb, b + hb + 1):
                 vals[m] = rem[sb, j]
                 m += 1
-        rem_b = np.median(vals[:m])
+        rem_b = _small_median(vals, m)
+        excess = rem[s, b] - max(rem_f, rem_b)
+        if not excess > thr:
+            continue
         t = thr
         if rem_k > 0.0:
             k = 0
@@ -995,7 +1013,7 @@ def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf,
                         buf[k] = abs(rem[sn, j] - rem[sn, j - 1])
                         k += 1
             t = max(t, rem_k * _robust_sigma(buf, k))
-        if rem[s, b] - max(rem_f, rem_b) > t:
+        if excess > t:
             amix[s, b] = True
 
 
