@@ -877,9 +877,10 @@ def _robust_sigma(buf, k):
 #: half widths, beams, of the windows the along-track rule compares: a
 #: front is looked for within b-2..b+2 of the neighbouring scan (a
 #: footprint at a corner reaches the next beam's surface), nearer than the
-#: other neighbouring scan throughout b-2..b+2 (a depth edge, not a grazing
-#: surface shifted by a fraction of a beam); the background's remission is
-#: the median over b-1..b+1; the noise is estimated over b-5..b+5.
+#: other neighbouring scan throughout b-4..b+4 (a depth edge, not a grazing
+#: surface shifted by up to two beams); the background's range and
+#: remission are taken over b-1..b+1; the noise is estimated over b-8..b+8
+#: of both neighbouring scans.
 _ALONG_FRONT = 2
 _ALONG_BACK = 1
 _ALONG_NOISE_HALF = 8
@@ -912,12 +913,14 @@ def _along_track_row(r, valid, rem, inscan, s, dmin, dmax, tol, thr, rem_k, buf,
     so the segmentation cannot see it.  Across the scans the two surfaces
     are seen whole: beam ``b`` is a candidate when one neighbouring scan
     (the front) has a beam within b-2..b+2 nearer by ``dmin`` than the
-    other (the background) at all of b-2..b+2, the two within ``dmax``,
+    other (the background) at all of b-4..b+4, the two within ``dmax``,
     and its own range lies between them (within ``tol``).  It is a mixed
     pixel when its reflectivity exceeds both surfaces' (the medians of the
-    front's beams and of the background at b-1..b+1, beams ``inscan``
-    flagged left out) by the threshold and by ``rem_k`` sigmas of their
-    remission noise (Ye Sec. II, step 3).
+    front's beams in front and of the background at b-1..b+1, beams
+    ``inscan`` flagged left out) by the threshold and by ``rem_k`` sigmas
+    of their remission noise (Ye Sec. II, step 3); a return within
+    ``dmin`` of the front must also exceed each front beam at b-1..b+1.
+    Found mixed pixels go to ``amix`` (``inscan`` is the in-scan mask).
     """
     n_beams = r.shape[1]
     hf = _ALONG_FRONT
@@ -1192,7 +1195,7 @@ def detect_mixed(range_m, remission, step_rad, config: MixedConfig, valid=None,
     if adjacent is None:
         adj = np.ones(shape[0], np.bool_)
     else:
-        adj = np.ascontiguousarray(adjacent, dtype=np.bool_)
+        adj = np.array(adjacent, dtype=np.bool_)       # a copy: row 0 is cleared below
         if adj.shape != (shape[0],):
             raise ValueError(f"adjacent must have shape ({shape[0]},), found {adj.shape}")
     if shape[0]:
