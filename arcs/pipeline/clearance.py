@@ -773,6 +773,7 @@ class Analyser:
         self.xs = _Store()          # profile cross-sections
         self.rdb = _RoadBuffer(near_m=o["road_near_m"])   # road points near overhead points
         self.ovs = _PointStore(o["overhead_budget_mb"], o["scratch_dir"])   # overhead points
+        self.occ = _structures.Occupancy()   # where structures are: overhead points, walls beside the road
         self.ln = _Store()          # line candidates
         self.sc = _Store()          # scans of every sensor (coverage)
         self.keep = _ScanKeep(o["scratch_dir"])   # full profile scans with overhead (details)
@@ -924,6 +925,8 @@ class Analyser:
                 with np.errstate(invalid="ignore"):
                     over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
                 _set_flat(c.cls, fl[over], CLS_OVERHEAD)
+                bes = ok & ccore[ri]      # beside the road: walls, piers (the structures' kinds)
+                self.occ.add_beside(csh[bes], cv[bes], ch[bes], cr[bes], le[bes], rt[bes])
                 rec = over & ccore[ri]
                 n_rec = int(np.count_nonzero(rec))
                 if n_rec:
@@ -1049,7 +1052,8 @@ class Analyser:
 
         # ---- structures: where the overhead points above the road lie
         # every overhead point's lane (kept with it for the measurement)
-        occ = _structures.Occupancy()
+        occ = self.occ
+        occ.unseen = tuple(self.unseen_sides or ())
 
         def lane_of(rec):
             lane = lm.lane_only(rec["sh"], rec["v"])

@@ -7,13 +7,37 @@ joined into runs; runs closer than ``merge_gap_m`` are one structure (the
 joints of a bridge deck, light openings in a tunnel roof).  A bin right at
 either end of a run holding a pair of points is the structure's edge (the
 bottom of a sign panel cut by two beams of one scan), a lone echo is not.
-The kind follows from the length along the drive and the height:
 
-- ``tunnel``  long (>= ``tunnel_min_m``),
-- ``bridge``  a deck (>= ``bridge_min_m``),
+A structure spans the carriageway: its points above the lanes reach at
+least ``span_min_m`` across (0.5 m lateral cells holding points, a gap of
+one cell bridged).  Street furniture beside the road (a lamp column and its
+arm, a signal head, a shelter's roof, a tree) reaching a little over the
+road's edge is not a structure: it is dropped and no lane is measured
+under it.
+
+The kind follows from what is over the road and what is beside it (the
+profile scanner's points beyond the road's borders, up to ``side_reach_m``
+out, binned by chainage and height: :meth:`Occupancy.add_beside`).  Along
+the structure, in blocks of ``wall_block_m`` where its underside was seen,
+a side is *walled* when its points fill (``wall_fill``) the height bands
+from ``wall_lo_m`` up to half a metre below the lowest underside there:
+a wall from the ground to the ceiling.  A guard rail or a noise barrier
+does not reach the ceiling; a pier does, but only for a block or two.
+
+- ``tunnel``  a continuous ceiling with walls on both sides for most of its
+  length (``wall_frac`` of the blocks on each side), and long
+  (>= ``tunnel_min_m``) or vaulted across the road (``arch_m``: a short
+  piece of a tunnel seen at the start or end of a survey),
+- ``bridge``  any other deck (>= ``bridge_min_m``), however long: open
+  sides or piers,
 - ``barrier`` short and low (an over-height protection barrier, APB, hangs
   at the posted clearance of the tunnel behind it: lower than ``barrier_max_m``),
 - ``overhead`` short and high (sign gantry, cables, pipes).
+
+Without points beside the road (:func:`find_structures` given only the
+overhead points) the sides are unknown and a long or vaulted structure is a
+tunnel; a side the profile scanner never sees (``Occupancy.unseen``) is not
+held against a tunnel.
 """
 
 from __future__ import annotations
@@ -33,6 +57,13 @@ DEFAULTS = dict(
     bridge_min_m=4.0,
     barrier_max_m=4.9,
     arch_m=0.35,         # underside rising this much from the sides to the middle: a vault
+    span_min_m=2.0,      # a structure reaches this far across the lanes (less: street furniture)
+    wall_block_m=2.0,    # along the structure, blocks in which each side is walled or not
+    wall_lo_m=1.0,       # a wall fills the height bands from here (above a guard rail) ...
+    wall_below_ceiling_m=0.5,   # ... up to this far below the lowest underside of the block
+    wall_fill=0.8,       # fraction of those bands holding points
+    wall_min_pts=2,      # points in a band (per block and side) to fill it
+    wall_frac=0.6,       # a tunnel: blocks walled on each side, and blocks with a ceiling
 )
 
 
@@ -44,18 +75,79 @@ class Occupancy:
     Per chainage bin (``bin_m``) of the points above the road: count,
     lowest and highest chainage, lowest raw height; per (chainage bin,
     0.5 m lateral bin) of the points for the vault test: count and lowest
-    raw height.
+    raw height, and of the points above the road (the span across it):
+    count; per (chainage bin, side, height
+    band ``h_bin_m``) of the points beside the road (:meth:`add_beside`):
+    count.  ``unseen`` names the sides ("left", "right") the profile scanner
+    never sees.
     """
 
-    def __init__(self, bin_m: float = DEFAULTS["bin_m"], v_bin_m: float = 0.5):
+    def __init__(self, bin_m: float = DEFAULTS["bin_m"], v_bin_m: float = 0.5,
+                 h_bin_m: float = 0.5, side_reach_m: float = 5.0):
         self.bin_m = float(bin_m)
         self.v_bin_m = float(v_bin_m)
+        self.h_bin_m = float(h_bin_m)
+        self.side_reach_m = float(side_reach_m)
+        self._n_bands = int(np.ceil(10.0 / self.h_bin_m))   # beside the road: bands up to 10 m (the last holds all above)
         self._road = []      # (bin, count, smin, smax, hmin) per add
         self._wide = []      # (bin, vbin, count, hmin) per add
+        self._roadv = []     # (bin, vbin, count) of the points above the road, per add
+        self._side = []      # (bin, side, hband, count) per add_beside
+        self.beside = False  # add_beside was called: the sides are known
+        self.unseen: tuple[str, ...] = ()
+
+    def add_beside(self, s, v, h, coef, left, right) -> None:
+        """Add the points of profile scans beside the road: chainage ``s``,
+        lateral ``v`` and height ``h`` above the path, with their scan's road
+        section (``coef`` (N, 3): road height c0 + c1 v + c2 v^2; road borders
+        ``left``, ``right`` (N,)).  Points beyond a border by at most
+        ``side_reach_m`` count, with their height above the road at that
+        border; the others (on the road, far out, no section) are ignored."""
+        self.beside = True
+        v = np.asarray(v, float)
+        if v.size == 0:
+            return
+        coef = np.asarray(coef, float).reshape(-1, 3)
+        left = np.asarray(left, float)
+        right = np.asarray(right, float)
+        with np.errstate(invalid="ignore"):
+            d_l = v - left
+            d_r = right - v
+            side = np.where(d_l > 0, 1, np.where(d_r > 0, -1, 0))
+            d = np.where(side > 0, d_l, d_r)
+            vb = np.where(side > 0, left, right)
+            hr = coef[:, 0] + coef[:, 1] * vb + coef[:, 2] * vb * vb
+            hh = np.asarray(h, float) - hr
+            keep = (side != 0) & (d <= self.side_reach_m) & (hh >= 0) & np.isfinite(hh)
+        if not keep.any():
+            return
+        b = np.floor(np.asarray(s, float)[keep] / self.bin_m).astype(np.int64)
+        j = np.minimum(np.floor(hh[keep] / self.h_bin_m).astype(np.int64), self._n_bands - 1)
+        b0 = int(b.min())
+        key = ((b - b0) * 2 + (side[keep] > 0)) * self._n_bands + j
+        cnt = np.bincount(key)
+        nz = np.flatnonzero(cnt)
+        j = nz % self._n_bands
+        bs = nz // self._n_bands
+        self._side.append((bs // 2 + b0, np.where(bs % 2 == 1, 1, -1), j, cnt[nz]))
+
+    def side_cells(self):
+        """(bin, side (+1 left, -1 right), height band, count) merged over every add_beside."""
+        if not self._side:
+            z = np.zeros(0, np.int64)
+            return z, z, z, z
+        b, sd, j, cnt = (np.concatenate(x) for x in zip(*self._side, strict=True))
+        key = np.stack([b, sd, j], axis=1)
+        u, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        out_c = np.bincount(inv, weights=cnt, minlength=len(u)).astype(np.int64)
+        self._side = [(u[:, 0], u[:, 1], u[:, 2], out_c)]
+        return u[:, 0], u[:, 1], u[:, 2], out_c
 
     def add(self, s, h, v=None, *, wide=None):
-        """Add points above the road ``(s, h)`` (lateral ``v``), and the
-        points for the vault test ``wide = (s, v, h)`` (default: the same)."""
+        """Add points above the road ``(s, h)`` (lateral ``v``: their span
+        across the road), and the points for the vault test ``wide = (s, v,
+        h)`` (default: the same)."""
         s = np.asarray(s, float)
         h = np.asarray(h, float)
         if s.size:
@@ -72,6 +164,13 @@ class Occupancy:
             np.minimum.at(hmin, i, h)
             nz = np.flatnonzero(cnt)
             self._road.append((nz + b0, cnt[nz], smin[nz], smax[nz], hmin[nz]))
+            if v is not None:
+                c = np.floor(np.asarray(v, float) / self.v_bin_m).astype(np.int64)
+                c0 = int(c.min())
+                nc = int(c.max()) - c0 + 1
+                rc = np.bincount(i * nc + (c - c0))
+                rz = np.flatnonzero(rc)
+                self._roadv.append((rz // nc + b0, rz % nc + c0, rc[rz]))
         if wide is None and v is not None:
             wide = (s, v, h)
         if wide is not None:
@@ -97,10 +196,11 @@ class Occupancy:
         if s.size == 0:
             return
         ds = np.zeros(0) if ds is None else np.ascontiguousarray(ds)
-        road, wide = _occupancy_kernel(s, ds, np.ascontiguousarray(h), np.ascontiguousarray(v),
-                                       np.ascontiguousarray(inroad, bool), self.bin_m, self.v_bin_m)
+        road, wide, roadv = _occupancy_kernel(s, ds, np.ascontiguousarray(h), np.ascontiguousarray(v),
+                                              np.ascontiguousarray(inroad, bool), self.bin_m, self.v_bin_m)
         if road[0].size:
             self._road.append(road)
+            self._roadv.append(roadv)
         if wide[0].size:
             self._wide.append(wide)
 
@@ -121,6 +221,18 @@ class Occupancy:
         self._road = [(u, out_c, out_lo, out_hi, out_h)]
         return u, out_c, out_lo, out_hi, out_h
 
+    def road_cells(self):
+        """(bin, vbin, count) of the points above the road, merged over every add."""
+        if not self._roadv:
+            z = np.zeros(0, np.int64)
+            return z, z, z
+        b, c, cnt = (np.concatenate(x) for x in zip(*self._roadv, strict=True))
+        key = np.stack([b, c], axis=1)
+        u, inv = np.unique(key, axis=0, return_inverse=True)
+        out_c = np.bincount(inv.reshape(-1), weights=cnt, minlength=len(u)).astype(np.int64)
+        self._roadv = [(u[:, 0], u[:, 1], out_c)]
+        return u[:, 0], u[:, 1], out_c
+
     def wide_cells(self):
         """(bin, vbin, count, hmin) merged over every add."""
         if not self._wide:
@@ -140,8 +252,9 @@ class Occupancy:
 @njit(cache=True)
 def _occupancy_kernel(s_base, ds, h, v, inroad, bin_m, v_bin_m):
     """Occupancy.add's bins of one record in one pass: ((bin, count, smin,
-    smax, hmin) of the in-road points, (bin, vbin, count, hmin) of all);
-    chainage s_base + ds (ds may be empty: s_base)."""
+    smax, hmin) of the in-road points, (bin, vbin, count, hmin) of all,
+    (bin, vbin, count) of the in-road points); chainage s_base + ds (ds may
+    be empty: s_base)."""
     n = s_base.size
     has_ds = ds.size == n
     s = np.empty(n)
@@ -166,6 +279,7 @@ def _occupancy_kernel(s_base, ds, h, v, inroad, bin_m, v_bin_m):
     hmin = np.full(nb, np.inf)
     wcnt = np.zeros(nb * nc, np.int64)
     wmin = np.full(nb * nc, np.inf)
+    rcnt = np.zeros(nb * nc, np.int64)
     for i in range(n):
         b = int(np.floor(s[i] / bin_m) - b_lo)
         c = int(np.floor(v[i] / v_bin_m) - c_lo)
@@ -174,6 +288,7 @@ def _occupancy_kernel(s_base, ds, h, v, inroad, bin_m, v_bin_m):
         wmin[k] = min(wmin[k], h[i])
         if inroad[i]:
             cnt[b] += 1
+            rcnt[k] += 1
             smin[b] = min(smin[b], s[i])
             smax[b] = max(smax[b], s[i])
             hmin[b] = min(hmin[b], h[i])
@@ -183,10 +298,12 @@ def _occupancy_kernel(s_base, ds, h, v, inroad, bin_m, v_bin_m):
     c0 = np.int64(c_lo)
     road = (nz + b0, cnt[nz], smin[nz], smax[nz], hmin[nz])
     wide = (wz // nc + b0, wz % nc + c0, wcnt[wz], wmin[wz])
-    return road, wide
+    rz = np.flatnonzero(rcnt)
+    roadv = (rz // nc + b0, rz % nc + c0, rcnt[rz])
+    return road, wide, roadv
 
 
-def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):
+def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None, beside=None):
     """Find and classify overhead structures.
 
     Parameters
@@ -196,12 +313,17 @@ def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):
     clear_raw : (N,) float64
         Their raw height above the road (m), used for the kind only.
     v : (N,) float64, optional
-        Their lateral offset (m): a structure whose underside is vaulted
-        across the road (``arch_m`` higher in the middle than at the sides)
-        is a tunnel even when the survey saw only a short piece of it.
+        Their lateral offset (m): how far across the road a structure
+        reaches (less than ``span_min_m``: not one).
     wide : (s, v, h) arrays, optional
-        All overhead points, also outside the lanes, for the vault test (a
-        tunnel's vault comes down beyond the edge lines).
+        All overhead points, also outside the lanes (default: those above
+        the road), for the vault test: a structure whose underside is
+        vaulted across the road (``arch_m`` higher in the middle than at the
+        sides; a tunnel's vault comes down beyond the edge lines) may be a
+        tunnel even when the survey saw only a short piece of it.
+    beside : (s, v, h, coef, left, right) arrays, optional
+        Profile-scan points with their road sections, for the walls
+        (:meth:`Occupancy.add_beside`).
     opts : dict, optional
         Overrides of :data:`DEFAULTS`.
 
@@ -209,12 +331,15 @@ def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None):
     -------
     list of dict
         ``start_chainage_m``, ``end_chainage_m``, ``kind``, ``n_points``,
-        ``lowest_raw_m`` per structure, in chainage order.
+        ``lowest_raw_m``, ``vaulted``, ``walled`` per structure, in chainage
+        order.
     """
     o = dict(DEFAULTS)
     o.update(opts or {})
     occ = Occupancy(o["bin_m"])
     occ.add(s, clear_raw, v, wide=wide)
+    if beside is not None:
+        occ.add_beside(*beside)
     return find_structures_binned(occ, o)
 
 
@@ -238,6 +363,9 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
     starts = np.r_[bins[on[0]], bins[on[cut + 1]]]
     ends = np.r_[bins[on[cut]], bins[on[-1]]]
     wb, wc, wcnt, wh = occ.wide_cells()
+    rvb, rvc, rvcnt = occ.road_cells()
+    side = occ.side_cells() if occ.beside else None
+    seen = [k for k, name in ((1, "left"), (-1, "right")) if name not in occ.unseen]
     out = []
     for a, e in zip(starts, ends, strict=False):      # one iteration per structure
         # a bin right at either end holding a pair of points is the
@@ -248,6 +376,10 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
         n_pts = int(cnt[m].sum())
         if n_pts < o["min_pts"]:
             continue
+        mv = (rvb >= a - 1) & (rvb <= e + 1)
+        span = _span_cells(rvc[mv], rvcnt[mv], occ.v_bin_m) if rvb.size else np.inf
+        if span < o["span_min_m"]:
+            continue            # beside the road, reaching a little over it: street furniture
         # extent: robust ends (a stray echo in the first/last bin is cut by
         # the occupancy; the extreme points of occupied bins remain)
         st, en = float(smin[m].min()), float(smax[m].max())
@@ -257,7 +389,12 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
         if length >= o["bridge_min_m"] and wb.size:
             mw = (wb >= a) & (wb <= e)
             arched = _vaulted_cells(wc[mw], wcnt[mw], wh[mw], o["arch_m"])
-        if length >= o["tunnel_min_m"] or arched:
+        walled, fr = None, {}
+        if side is not None and seen and length >= o["bridge_min_m"]:
+            mr = (bins >= a) & (bins <= e)
+            fr = _wall_fractions(bins[mr], cnt[mr], hmin[mr], side, seen, a, b, occ.h_bin_m, o)
+            walled = bool(min(fr.values()) >= o["wall_frac"])
+        if (length >= o["tunnel_min_m"] or arched) and walled is not False:
             kind = "tunnel"
         elif length >= o["bridge_min_m"]:
             kind = "bridge"
@@ -266,8 +403,66 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
         else:
             kind = "overhead"
         out.append(dict(start_chainage_m=st, end_chainage_m=en, kind=kind, vaulted=bool(arched),
-                        n_points=n_pts, lowest_raw_m=low))
+                        walled=walled, wall_frac=fr, span_m=float(span), n_points=n_pts,
+                        lowest_raw_m=low))
     return out
+
+
+def _span_cells(c, cnt, v_bin_m, min_pts: int = 2):
+    """How far across the road a structure's overhead points reach (m): the
+    longest run of lateral cells holding ``min_pts`` points, a gap of one
+    cell bridged (a beam between two sign panels, a dark stripe)."""
+    if c.size == 0:
+        return 0.0
+    c0 = int(c.min())
+    tot = np.bincount(c - c0, weights=cnt)
+    idx = np.flatnonzero(tot >= min_pts)
+    if idx.size == 0:
+        return 0.0
+    cut = np.flatnonzero(np.diff(idx) > 2)
+    lo = np.r_[idx[0], idx[cut + 1]]
+    hi = np.r_[idx[cut], idx[-1]]
+    return float((hi - lo + 1).max() * v_bin_m)
+
+
+def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, h_bin_m, o):
+    """Over the structure's chainage bins ``a``.., the fraction of the blocks
+    where the ceiling was seen in which each seen side has a wall from the
+    ground to the ceiling, {"left": f, "right": f, "ceiling": f}; "ceiling"
+    the fraction of all blocks where the ceiling was seen (continuous).
+
+    ``rb, rcnt, rh``: the structure's road bins (bin, count, lowest height);
+    ``side``: :meth:`Occupancy.side_cells`."""
+    per = max(1, int(round(o["wall_block_m"] / bin_m)))
+    kb = (rb - a) // per
+    nblk = int(kb.max()) + 1
+    ceil = np.full(nblk, np.inf)
+    ok = rcnt >= o["min_pts_bin"]
+    np.minimum.at(ceil, kb[ok], rh[ok])
+    has = np.isfinite(ceil)
+    fr = {"ceiling": float(has.mean())}
+    if not has.any():
+        return fr | {"left": 0.0, "right": 0.0}
+    sb, sd, sj, sc = side
+    m = (sb >= a) & (sb < a + nblk * per)
+    sb, sd, sj, sc = sb[m], sd[m], sj[m], sc[m]
+    j_lo = int(np.ceil(o["wall_lo_m"] / h_bin_m - 1e-9))
+    top = np.where(has, ceil - o["wall_below_ceiling_m"], 0.0)
+    j_hi = np.maximum(np.floor(top / h_bin_m + 1e-9).astype(np.int64), j_lo + 3)   # bands j_lo .. j_hi - 1
+    blocks = np.flatnonzero(has)
+    need = j_hi - j_lo
+    for k in seen:
+        ms = (sd == k) & (sj >= j_lo)
+        kb_s = (sb[ms] - a) // per
+        js = sj[ms]
+        inside = js < j_hi[kb_s]
+        kb_s, js, n = kb_s[inside], js[inside] - j_lo, sc[ms][inside]
+        nj = int(need.max())
+        pts = np.bincount(kb_s * nj + js, weights=n, minlength=nblk * nj).reshape(nblk, nj)
+        filled = (pts >= o["wall_min_pts"]).sum(axis=1)          # bands holding points, per block
+        wall = filled[blocks] >= o["wall_fill"] * need[blocks]
+        fr["left" if k > 0 else "right"] = float(wall.mean())
+    return fr
 
 
 def _vaulted_cells(c, cnt, h, arch_m, wall_below_m: float = 3.0):

@@ -78,9 +78,161 @@ def test_occupancy_points_equals_add():
     inroad = np.abs(v) < 5
     a, b = Occupancy(), Occupancy()
     for part in np.array_split(np.arange(s.size), 3):
-        a.add(s[part][inroad[part]], h[part][inroad[part]], wide=(s[part], v[part], h[part]))
+        a.add(s[part][inroad[part]], h[part][inroad[part]], v[part][inroad[part]],
+              wide=(s[part], v[part], h[part]))
         b.add_points(s[part], h[part], v[part], inroad[part])
     for x, y in zip(a.road_bins(), b.road_bins(), strict=True):
         assert np.array_equal(x, y)
     for x, y in zip(a.wide_cells(), b.wide_cells(), strict=True):
         assert np.array_equal(x, y)
+    for x, y in zip(a.road_cells(), b.road_cells(), strict=True):
+        assert x.size and np.array_equal(x, y)
+
+
+# --------------------------------------------------------------------------
+# kinds from geometry: what is over the road and what stands beside it
+# --------------------------------------------------------------------------
+
+ROAD_L, ROAD_R = 5.0, -5.0          # road borders (lateral, m)
+
+
+def _survey(parts, step=0.5, rng=None, scan_pts=40):
+    """Profile scans every ``step`` m along, as the Analyser feeds them:
+    ``parts`` (kind, s0, s1, ...):
+
+    - ("deck", s0, s1, h, v0, v1): underside at h over v0..v1,
+    - ("wall", s0, s1, side, d, top): a wall d m beyond the border of side
+      (+1 left, -1 right) from the ground up to ``top``,
+    - ("verge", s0, s1): the ground beside the road, on both sides.
+
+    Returns the overhead points (s, h, v) and the points beside
+    (s, v, h, coef, left, right) for find_structures."""
+    rng = rng or np.random.default_rng(0)
+    os_, oh, ov, bs, bv, bh = [], [], [], [], [], []
+    for p in parts:
+        kind, s0, s1 = p[:3]
+        scans = np.arange(np.ceil(s0 / step) * step, s1 + 1e-9, step)
+        if scans.size == 0:
+            continue
+        if kind == "deck":
+            h, v0, v1 = p[3:]
+            n = scan_pts
+            s = np.repeat(scans, n)
+            v = np.tile(np.linspace(v0, v1, n), scans.size)
+            os_.append(s)
+            oh.append(h + rng.normal(0, 0.01, s.size))
+            ov.append(v)
+        elif kind == "wall":
+            side, d, top = p[3:]
+            hh = np.arange(0.0, top, 0.04)
+            s = np.repeat(scans, hh.size)
+            bs.append(s)
+            bh.append(np.tile(hh, scans.size) + rng.normal(0, 0.01, s.size))
+            bv.append(np.full(s.size, (ROAD_L + d) if side > 0 else (ROAD_R - d)))
+        elif kind == "verge":
+            d = np.arange(0.0, 5.0, 0.1)
+            for v in (ROAD_L + d, ROAD_R - d):
+                s = np.repeat(scans, d.size)
+                bs.append(s)
+                bv.append(np.tile(v, scans.size))
+                bh.append(rng.normal(0.0, 0.01, s.size) + 0.02 * np.tile(d, scans.size))
+    cat = lambda x: np.concatenate(x) if x else np.zeros(0)  # noqa: E731
+    s, h, v = cat(os_), cat(oh), cat(ov)
+    b_s, b_v, b_h = cat(bs), cat(bv), cat(bh)
+    n = b_s.size
+    beside = (b_s, b_v, b_h, np.zeros((n, 3)), np.full(n, ROAD_L), np.full(n, ROAD_R))
+    return s, h, v, beside
+
+
+def _kinds(parts, opts=None, **kw):
+    s, h, v, beside = _survey(parts, **kw)
+    inroad = (v <= ROAD_L) & (v >= ROAD_R)
+    st = find_structures(s[inroad], h[inroad], opts, v=v[inroad], wide=(s, v, h), beside=beside)
+    return st
+
+
+def test_long_deck_on_piers_is_a_bridge_a_walled_tunnel_is_a_tunnel():
+    """A 60 m deck over the road on piers (1 m columns every 20 m, both
+    sides, from the ground up to the deck) is a bridge, however long; the
+    same ceiling with walls from the ground to it along both sides is a
+    tunnel.  The old rule called anything over 40 m a tunnel."""
+    deck = [("deck", 100.0, 160.0, 5.5, -5.5, 5.5), ("verge", 90.0, 170.0)]
+    piers = [("wall", x, x + 1.0, side, 1.5, 5.5) for x in (100.0, 120.0, 140.0, 159.0) for side in (1, -1)]
+    st = _kinds(deck + piers)
+    assert [x["kind"] for x in st] == ["bridge"]
+    assert st[0]["walled"] is False
+    assert 59.0 < st[0]["end_chainage_m"] - st[0]["start_chainage_m"] < 60.5
+    # open sides, nothing beside it: a bridge too
+    assert [x["kind"] for x in _kinds(deck)] == ["bridge"]
+    walls = [("wall", 100.0, 160.0, side, 1.0, 5.5) for side in (1, -1)]
+    st = _kinds(deck + walls)
+    assert [x["kind"] for x in st] == ["tunnel"] and st[0]["walled"] is True
+    # niches or a lay-by along a fifth of one wall: still a tunnel
+    niche = [("wall", 100.0, 112.0, 1, 1.0, 5.5), ("wall", 112.0, 160.0, -1, 1.0, 5.5),
+             ("wall", 112.0, 124.0, 1, 6.0, 5.5), ("wall", 124.0, 160.0, 1, 1.0, 5.5)]
+    assert [x["kind"] for x in _kinds(deck + niche)] == ["tunnel"]
+    # a wall on one side only (a deck along a retaining wall): a bridge
+    one = [("wall", 100.0, 160.0, 1, 1.0, 5.5)]
+    assert [x["kind"] for x in _kinds(deck + one)] == ["bridge"]
+
+
+def test_noise_barriers_under_a_long_deck_do_not_make_it_a_tunnel():
+    """Walls that stop well below the deck (noise barriers, 3.5 m, under a
+    deck at 6.5 m) are not a tunnel's walls: they do not reach the ceiling."""
+    deck = [("deck", 100.0, 170.0, 6.5, -5.5, 5.5)]
+    noise = [("wall", 100.0, 170.0, side, 1.0, 3.5) for side in (1, -1)]
+    assert [x["kind"] for x in _kinds(deck + noise)] == ["bridge"]
+    full = [("wall", 100.0, 170.0, side, 1.0, 6.5) for side in (1, -1)]
+    assert [x["kind"] for x in _kinds(deck + full)] == ["tunnel"]
+
+
+def test_a_side_never_seen_is_not_held_against_a_tunnel():
+    from arcs.pipeline.structures import Occupancy, find_structures_binned
+
+    s, h, v, beside = _survey([("deck", 100.0, 160.0, 5.0, -5.5, 5.5),
+                               ("wall", 100.0, 160.0, 1, 1.0, 5.0)])
+    for unseen, kind in (((), "bridge"), (("right",), "tunnel")):
+        occ = Occupancy()
+        occ.unseen = unseen
+        occ.add(s, h, v)
+        occ.add_beside(*beside)
+        assert [x["kind"] for x in find_structures_binned(occ)] == [kind]
+
+
+def test_a_vault_needs_walls_when_the_sides_are_seen():
+    """A short piece of a vault with walls beside it is a tunnel (the survey
+    ended inside); an arch over the road on open sides is a bridge."""
+    rng = np.random.default_rng(3)
+    n = 6000
+    s = rng.uniform(0, 20, n)
+    v = rng.uniform(-5, 5, n)
+    vault = 4.3 + 0.9 * (1 - (v / 5) ** 2)
+    _, _, _, walls = _survey([("wall", 0.0, 20.0, side, 0.5, 4.3) for side in (1, -1)])
+    _, _, _, open_ = _survey([("verge", 0.0, 20.0)])
+    assert [x["kind"] for x in find_structures(s, vault, v=v, beside=walls)] == ["tunnel"]
+    assert [x["kind"] for x in find_structures(s, vault, v=v, beside=open_)] == ["bridge"]
+
+
+def test_street_furniture_beside_the_road_is_no_structure():
+    """A lamp column 1.5 m beyond the left border with its arm reaching
+    1 m over the road at 7 m (scanned densely), a signal head over the
+    right edge, a shelter roof: none is a structure.  A gantry over the
+    whole road at the same height is an ``overhead``, an APB a ``barrier``,
+    a sign cantilevered over one lane from the edge is an ``overhead``."""
+    furniture = [("deck", 200.0, 200.6, 7.0, 4.0, 5.5),      # lamp arm + head
+                 ("wall", 200.0, 200.3, 1, 1.5, 7.2),        # its column
+                 ("deck", 300.0, 300.4, 3.2, -5.5, -4.4),    # signal head over the right edge
+                 ("deck", 400.0, 412.0, 2.7, 3.6, 5.5),      # shelter roof
+                 ("verge", 190.0, 420.0)]
+    s, h, v, _ = _survey(furniture, step=0.05)
+    inroad = (v <= ROAD_L) & (v >= ROAD_R)
+    assert inroad.sum() > 300
+    assert find_structures(s[inroad], h[inroad], v=v[inroad], wide=(s, v, h)) == []
+    # without the lateral offsets the old rule: the lamp arm was an "overhead"
+    assert "overhead" in [x["kind"] for x in find_structures(s[inroad], h[inroad])]
+    real = [("deck", 500.0, 500.6, 5.6, -5.5, 5.5),          # gantry
+            ("deck", 600.0, 600.4, 4.4, -5.5, 5.5),          # APB
+            ("deck", 700.0, 700.5, 5.4, 1.4, 5.5)]           # cantilever sign over the left lane
+    st = _kinds(furniture + real, step=0.05)
+    assert [x["kind"] for x in st] == ["overhead", "barrier", "overhead"]
+    assert [round(x["start_chainage_m"]) for x in st] == [500, 600, 700]
