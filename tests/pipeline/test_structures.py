@@ -236,3 +236,24 @@ def test_street_furniture_beside_the_road_is_no_structure():
     st = _kinds(furniture + real, step=0.05)
     assert [x["kind"] for x in st] == ["overhead", "barrier", "overhead"]
     assert [round(x["start_chainage_m"]) for x in st] == [500, 600, 700]
+
+
+def test_simulated_kinds_from_geometry(tmp_path):
+    """arcs simulate + arcs process over tests/pipeline/scenes/kinds_geometry.toml:
+    a lamp arm reaching 1 m over the left lane (no structure, no lane
+    measured there), a 60 m deck on four piers (bridge), a sign gantry
+    (overhead), an APB (barrier), a 90 m tunnel with walls (tunnel)."""
+    from pathlib import Path
+
+    from arcs.pipeline.process import ProcessOptions, process_session
+    from arcs.sim.simulate import simulate
+
+    scene = Path(__file__).parent / "scenes" / "kinds_geometry.toml"
+    sess = simulate(scene, tmp_path / "session", seed=2)
+    res = process_session(sess, tmp_path / "out", ProcessOptions(report=False, quiet=True))
+    st = res.results["structures"]
+    got = [(x["kind"], round(x["start_chainage_m"] / 10) * 10) for x in st]
+    # road s of the scene - about 1.4 m (where the drive starts)
+    assert [k for k, _ in got] == ["bridge", "overhead", "barrier", "tunnel"], got
+    assert [c for _, c in got] == [120, 240, 300, 340], got
+    assert 59.0 < st[0]["end_chainage_m"] - st[0]["start_chainage_m"] < 61.0
