@@ -13,7 +13,8 @@ least ``span_min_m`` across (0.5 m lateral cells holding points, a gap of
 one cell bridged).  Street furniture beside the road (a lamp column and its
 arm, a signal head, a shelter's roof, a tree) reaching a little over the
 road's edge is not a structure: it is dropped and no lane is measured
-under it.
+under it, also where it stands near a structure (a part at either end of a
+run, ``part_gap_m`` from the rest, not reaching across).
 
 The kind follows from what is over the road and what is beside it (the
 profile scanner's points beyond the road's borders, up to ``side_reach_m``
@@ -58,6 +59,7 @@ DEFAULTS = dict(
     barrier_max_m=4.9,
     arch_m=0.35,         # underside rising this much from the sides to the middle: a vault
     span_min_m=2.0,      # a structure reaches this far across the lanes (less: street furniture)
+    part_gap_m=1.5,      # a part of a run this far from the rest may be street furniture beside it
     wall_block_m=2.0,    # along the structure, blocks in which each side is walled or not
     wall_lo_m=1.0,       # a wall fills the height bands from here (above a guard rail) ...
     wall_below_ceiling_m=0.5,   # ... up to this far below the lowest underside of the block
@@ -367,7 +369,12 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
     side = occ.side_cells() if occ.beside else None
     seen = [k for k, name in ((1, "left"), (-1, "right")) if name not in occ.unseen]
     out = []
+    occ_bins = bins[on]
     for a, e in zip(starts, ends, strict=False):      # one iteration per structure
+        if rvb.size:
+            # street furniture at either end (a lamp arm a few metres before
+            # a bridge) is not part of the structure, and no lane is measured under it
+            a, e = _trim_furniture(occ_bins, a, e, (rvb, rvc, rvcnt), occ.v_bin_m, b, o)
         # a bin right at either end holding a pair of points is the
         # structure's edge (a sign panel's bottom cut by two beams of one
         # scan), not a stray echo
@@ -406,6 +413,32 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
                         walled=walled, wall_frac=fr, span_m=float(span), n_points=n_pts,
                         lowest_raw_m=low))
     return out
+
+
+def _trim_furniture(occ_bins, a, e, cells, v_bin_m, bin_m, o):
+    """The run of occupied chainage bins ``a`` .. ``e`` without the parts at
+    either end (separated from the rest by more than ``part_gap_m``) that do
+    not reach ``span_min_m`` across the lanes: street furniture beside a
+    structure."""
+    rb, rc, rn = cells
+    ob = occ_bins[(occ_bins >= a) & (occ_bins <= e)]
+    cut = np.flatnonzero(np.diff(ob) * bin_m - bin_m > o["part_gap_m"])
+    if cut.size == 0:
+        return a, e
+    lo = list(np.r_[ob[0], ob[cut + 1]])
+    hi = list(np.r_[ob[cut], ob[-1]])
+
+    def spans(i):
+        m = (rb >= lo[i] - 1) & (rb <= hi[i] + 1)
+        return _span_cells(rc[m], rn[m], v_bin_m) >= o["span_min_m"]
+
+    while len(lo) > 1 and not spans(0):
+        lo.pop(0)
+        hi.pop(0)
+    while len(lo) > 1 and not spans(len(lo) - 1):
+        lo.pop()
+        hi.pop()
+    return lo[0], hi[-1]
 
 
 def _span_cells(c, cnt, v_bin_m, min_pts: int = 2):

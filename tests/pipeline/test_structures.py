@@ -257,3 +257,19 @@ def test_simulated_kinds_from_geometry(tmp_path):
     assert [k for k, _ in got] == ["bridge", "overhead", "barrier", "tunnel"], got
     assert [c for _, c in got] == [120, 240, 300, 340], got
     assert 59.0 < st[0]["end_chainage_m"] - st[0]["start_chainage_m"] < 61.0
+
+
+def test_furniture_next_to_a_structure_is_not_part_of_it():
+    """A lamp arm at 5.0 m reaching 1 m over the road 2.4 m before a bridge
+    whose deck is at 5.5 m (closer than merge_gap_m): the bridge starts at
+    its deck, so no lane is measured under the lamp.  A deck skewed across
+    the road (its edge crossing the lanes over 3 m along) keeps its ends."""
+    parts = [("deck", 97.0, 97.4, 5.0, 4.0, 5.5),
+             ("deck", 100.0, 112.0, 5.5, -5.5, 5.5)]
+    st = _kinds(parts, step=0.1)
+    assert len(st) == 1 and st[0]["kind"] == "bridge"
+    assert abs(st[0]["start_chainage_m"] - 100.0) < 0.05 and st[0]["lowest_raw_m"] > 5.4
+    skew = [("deck", 100.0 + 0.3 * i, 100.3 + 0.3 * i, 5.5, 5.0 - i, 5.5) for i in range(10)]
+    skew += [("deck", 103.0, 112.0, 5.5, -5.5, 5.5)]
+    st = _kinds(skew, step=0.1)
+    assert len(st) == 1 and abs(st[0]["start_chainage_m"] - 100.0) < 0.05
