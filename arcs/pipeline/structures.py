@@ -80,13 +80,14 @@ class Occupancy:
     raw height, and of the points above the road (the span across it):
     count; per (chainage bin, side, height
     band ``h_bin_m``) of the points beside the road (:meth:`add_beside`):
-    count.  ``unseen`` names the sides ("left", "right") the profile scanner
+    count (chainage bins of ``side_bin_m``).  ``unseen`` names the sides ("left", "right") the profile scanner
     never sees.
     """
 
     def __init__(self, bin_m: float = DEFAULTS["bin_m"], v_bin_m: float = 0.5,
-                 h_bin_m: float = 0.5, side_reach_m: float = 5.0):
+                 h_bin_m: float = 0.5, side_reach_m: float = 5.0, side_bin_m: float = 1.0):
         self.bin_m = float(bin_m)
+        self.side_bin_m = float(side_bin_m)
         self.v_bin_m = float(v_bin_m)
         self.h_bin_m = float(h_bin_m)
         self.side_reach_m = float(side_reach_m)
@@ -94,7 +95,7 @@ class Occupancy:
         self._road = []      # (bin, count, smin, smax, hmin) per add
         self._wide = []      # (bin, vbin, count, hmin) per add
         self._roadv = []     # (bin, vbin, count) of the points above the road, per add
-        self._side = []      # (bin, side, hband, count) per add_beside
+        self._side = []      # (side bin, side, hband, count) per add_beside
         self.beside = False  # add_beside was called: the sides are known
         self.unseen: tuple[str, ...] = ()
 
@@ -123,7 +124,7 @@ class Occupancy:
             keep = (side != 0) & (d <= self.side_reach_m) & (hh >= 0) & np.isfinite(hh)
         if not keep.any():
             return
-        b = np.floor(np.asarray(s, float)[keep] / self.bin_m).astype(np.int64)
+        b = np.floor(np.asarray(s, float)[keep] / self.side_bin_m).astype(np.int64)
         j = np.minimum(np.floor(hh[keep] / self.h_bin_m).astype(np.int64), self._n_bands - 1)
         b0 = int(b.min())
         key = ((b - b0) * 2 + (side[keep] > 0)) * self._n_bands + j
@@ -131,10 +132,14 @@ class Occupancy:
         nz = np.flatnonzero(cnt)
         j = nz % self._n_bands
         bs = nz // self._n_bands
-        self._side.append((bs // 2 + b0, np.where(bs % 2 == 1, 1, -1), j, cnt[nz]))
+        self._side.append((bs // 2 + b0, np.where(bs % 2 == 1, 1, -1).astype(np.int8),
+                           j.astype(np.int8), cnt[nz].astype(np.int32)))
+        if len(self._side) >= 32:
+            self.side_cells()        # merged now and then: a long drive's cells stay few
 
     def side_cells(self):
-        """(bin, side (+1 left, -1 right), height band, count) merged over every add_beside."""
+        """(side bin (``side_bin_m``), side (+1 left, -1 right), height band,
+        count) merged over every add_beside."""
         if not self._side:
             z = np.zeros(0, np.int64)
             return z, z, z, z
@@ -142,9 +147,9 @@ class Occupancy:
         key = np.stack([b, sd, j], axis=1)
         u, inv = np.unique(key, axis=0, return_inverse=True)
         inv = inv.reshape(-1)
-        out_c = np.bincount(inv, weights=cnt, minlength=len(u)).astype(np.int64)
-        self._side = [(u[:, 0], u[:, 1], u[:, 2], out_c)]
-        return u[:, 0], u[:, 1], u[:, 2], out_c
+        out_c = np.bincount(inv, weights=cnt, minlength=len(u)).astype(np.int32)
+        self._side = [(u[:, 0], u[:, 1].astype(np.int8), u[:, 2].astype(np.int8), out_c)]
+        return self._side[0]
 
     def add(self, s, h, v=None, *, wide=None):
         """Add points above the road ``(s, h)`` (lateral ``v``: their span
@@ -399,7 +404,7 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
         walled, fr = None, {}
         if side is not None and seen and length >= o["bridge_min_m"]:
             mr = (bins >= a) & (bins <= e)
-            fr = _wall_fractions(bins[mr], cnt[mr], hmin[mr], side, seen, a, b, occ.h_bin_m, o)
+            fr = _wall_fractions(bins[mr], cnt[mr], hmin[mr], side, seen, a, b, occ, o)
             walled = bool(min(fr.values()) >= o["wall_frac"])
         if (length >= o["tunnel_min_m"] or arched) and walled is not False:
             kind = "tunnel"
@@ -458,7 +463,7 @@ def _span_cells(c, cnt, v_bin_m, min_pts: int = 2):
     return float((hi - lo + 1).max() * v_bin_m)
 
 
-def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, h_bin_m, o):
+def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, occ, o):
     """Over the structure's chainage bins ``a``.., the fraction of the blocks
     where the ceiling was seen in which each seen side has a wall from the
     ground to the ceiling, {"left": f, "right": f, "ceiling": f}; "ceiling"
@@ -466,8 +471,9 @@ def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, h_bin_m, o):
 
     ``rb, rcnt, rh``: the structure's road bins (bin, count, lowest height);
     ``side``: :meth:`Occupancy.side_cells`."""
-    per = max(1, int(round(o["wall_block_m"] / bin_m)))
-    kb = (rb - a) // per
+    blk = o["wall_block_m"]
+    s0 = a * bin_m
+    kb = np.floor((rb - a) * bin_m / blk).astype(np.int64)
     nblk = int(kb.max()) + 1
     ceil = np.full(nblk, np.inf)
     ok = rcnt >= o["min_pts_bin"]
@@ -477,8 +483,10 @@ def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, h_bin_m, o):
     if not has.any():
         return fr | {"left": 0.0, "right": 0.0}
     sb, sd, sj, sc = side
-    m = (sb >= a) & (sb < a + nblk * per)
-    sb, sd, sj, sc = sb[m], sd[m], sj[m], sc[m]
+    h_bin_m = occ.h_bin_m
+    kb_side = np.floor(((sb + 0.5) * occ.side_bin_m - s0) / blk).astype(np.int64)   # by the bin's middle
+    m = (kb_side >= 0) & (kb_side < nblk)
+    kb_side, sd, sj, sc = kb_side[m], sd[m], sj[m].astype(np.int64), sc[m]
     j_lo = int(np.ceil(o["wall_lo_m"] / h_bin_m - 1e-9))
     top = np.where(has, ceil - o["wall_below_ceiling_m"], 0.0)
     j_hi = np.maximum(np.floor(top / h_bin_m + 1e-9).astype(np.int64), j_lo + 3)   # bands j_lo .. j_hi - 1
@@ -486,7 +494,7 @@ def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, h_bin_m, o):
     need = j_hi - j_lo
     for k in seen:
         ms = (sd == k) & (sj >= j_lo)
-        kb_s = (sb[ms] - a) // per
+        kb_s = kb_side[ms]
         js = sj[ms]
         inside = js < j_hi[kb_s]
         kb_s, js, n = kb_s[inside], js[inside] - j_lo, sc[ms][inside]
