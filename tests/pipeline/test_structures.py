@@ -242,7 +242,9 @@ def test_simulated_kinds_from_geometry(tmp_path):
     """arcs simulate + arcs process over tests/pipeline/scenes/kinds_geometry.toml:
     a lamp arm reaching 1 m over the left lane (no structure, no lane
     measured there), a 60 m deck on four piers (bridge), a sign gantry
-    (overhead), an APB (barrier), a 90 m tunnel with walls (tunnel)."""
+    (overhead) with another lamp 2.5 m before it (its lanes are the
+    gantry's, at 5.6 m, not the lamp's 5.0 m), an APB (barrier), a 90 m
+    tunnel with walls (tunnel)."""
     from pathlib import Path
 
     from arcs.pipeline.process import ProcessOptions, process_session
@@ -257,6 +259,9 @@ def test_simulated_kinds_from_geometry(tmp_path):
     assert [k for k, _ in got] == ["bridge", "overhead", "barrier", "tunnel"], got
     assert [c for _, c in got] == [120, 240, 300, 340], got
     assert 59.0 < st[0]["end_chainage_m"] - st[0]["start_chainage_m"] < 61.0
+    gantry = st[1]
+    assert gantry["end_chainage_m"] - gantry["start_chainage_m"] < 1.0
+    assert gantry["lanes"] and min(ln["clearance_m"] for ln in gantry["lanes"]) > 5.5
 
 
 def test_furniture_next_to_a_structure_is_not_part_of_it():
