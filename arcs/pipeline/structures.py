@@ -19,8 +19,8 @@ run, ``part_gap_m`` from the rest, not reaching across).
 The kind follows from what is over the road and what is beside it (the
 profile scanner's points beyond the road's borders, up to ``side_reach_m``
 out, binned by chainage and height: :meth:`Occupancy.add_beside`).  Along
-the structure, in blocks of ``wall_block_m`` where its underside was seen,
-a side is *walled* when its points fill (``wall_fill``) the height bands
+the structure, in blocks of ``wall_block_m`` where its underside was seen
+and a profile scan swept the road, a side is *walled* when its points fill (``wall_fill``) the height bands
 from ``wall_lo_m`` up to half a metre below the lowest underside there:
 a wall from the ground to the ceiling.  A guard rail or a noise barrier
 does not reach the ceiling; a pier does, but only for a block or two.
@@ -60,7 +60,7 @@ DEFAULTS = dict(
     arch_m=0.35,         # underside rising this much from the sides to the middle: a vault
     span_min_m=2.0,      # a structure reaches this far across the lanes (less: street furniture)
     part_gap_m=1.5,      # a part of a run this far from the rest may be street furniture beside it
-    wall_block_m=2.0,    # along the structure, blocks in which each side is walled or not
+    wall_block_m=1.0,    # along the structure, blocks in which each side is walled or not
     wall_lo_m=1.0,       # a wall fills the height bands from here (above a guard rail) ...
     wall_below_ceiling_m=0.5,   # ... up to this far below the lowest underside of the block
     wall_fill=0.8,       # fraction of those bands holding points
@@ -88,6 +88,7 @@ class Occupancy:
                  h_bin_m: float = 0.5, side_reach_m: float = 5.0, side_bin_m: float = 1.0):
         self.bin_m = float(bin_m)
         self.side_bin_m = float(side_bin_m)
+        self.side_inset_m = 0.3
         self.v_bin_m = float(v_bin_m)
         self.h_bin_m = float(h_bin_m)
         self.side_reach_m = float(side_reach_m)
@@ -104,8 +105,10 @@ class Occupancy:
         lateral ``v`` and height ``h`` above the path, with their scan's road
         section (``coef`` (N, 3): road height c0 + c1 v + c2 v^2; road borders
         ``left``, ``right`` (N,)).  Points beyond a border by at most
-        ``side_reach_m`` count, with their height above the road at that
-        border; the others (on the road, far out, no section) are ignored."""
+        ``side_reach_m`` (or inside it by ``side_inset_m``) count, with
+        their height above the road at that border; points on the road surface (within 0.3 m of it) count as side
+        0 (where a profile scan swept); the others (far out, above the road,
+        no section) are ignored."""
         self.beside = True
         v = np.asarray(v, float)
         if v.size == 0:
@@ -116,30 +119,34 @@ class Occupancy:
         with np.errstate(invalid="ignore"):
             d_l = v - left
             d_r = right - v
-            side = np.where(d_l > 0, 1, np.where(d_r > 0, -1, 0))
+            # a wall standing at the border: its points lie on either side of
+            # the road's outermost point (their noise), count them all
+            inset = np.minimum(self.side_inset_m, 0.25 * (left - right))
+            side = np.where(d_l > -inset, 1, np.where(d_r > -inset, -1, 0))
             d = np.where(side > 0, d_l, d_r)
-            vb = np.where(side > 0, left, right)
+            vb = np.where(side > 0, left, np.where(side < 0, right, v))
             hr = coef[:, 0] + coef[:, 1] * vb + coef[:, 2] * vb * vb
             hh = np.asarray(h, float) - hr
-            keep = (side != 0) & (d <= self.side_reach_m) & (hh >= 0) & np.isfinite(hh)
+            on_road = (side == 0) & (np.abs(hh) <= 0.3)
+            keep = (((side != 0) & (d <= self.side_reach_m) & (hh >= 0)) | on_road) & np.isfinite(hh)
         if not keep.any():
             return
         b = np.floor(np.asarray(s, float)[keep] / self.side_bin_m).astype(np.int64)
-        j = np.minimum(np.floor(hh[keep] / self.h_bin_m).astype(np.int64), self._n_bands - 1)
+        j = np.clip(np.floor(hh[keep] / self.h_bin_m).astype(np.int64), 0, self._n_bands - 1)
         b0 = int(b.min())
-        key = ((b - b0) * 2 + (side[keep] > 0)) * self._n_bands + j
+        key = ((b - b0) * 3 + (side[keep] + 1)) * self._n_bands + j
         cnt = np.bincount(key)
         nz = np.flatnonzero(cnt)
         j = nz % self._n_bands
         bs = nz // self._n_bands
-        self._side.append((bs // 2 + b0, np.where(bs % 2 == 1, 1, -1).astype(np.int8),
+        self._side.append((bs // 3 + b0, (bs % 3 - 1).astype(np.int8),
                            j.astype(np.int8), cnt[nz].astype(np.int32)))
         if len(self._side) >= 32:
             self.side_cells()        # merged now and then: a long drive's cells stay few
 
     def side_cells(self):
-        """(side bin (``side_bin_m``), side (+1 left, -1 right), height band,
-        count) merged over every add_beside."""
+        """(side bin (``side_bin_m``), side (+1 left, -1 right, 0 the road
+        surface), height band, count) merged over every add_beside."""
         if not self._side:
             z = np.zeros(0, np.int64)
             return z, z, z, z
@@ -468,6 +475,8 @@ def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, occ, o):
     where the ceiling was seen in which each seen side has a wall from the
     ground to the ceiling, {"left": f, "right": f, "ceiling": f}; "ceiling"
     the fraction of all blocks where the ceiling was seen (continuous).
+    Only blocks with profile-scan points on the road surface count (an
+    open side may hold no point at all: the ground beyond the reach).
 
     ``rb, rcnt, rh``: the structure's road bins (bin, count, lowest height);
     ``side``: :meth:`Occupancy.side_cells`."""
@@ -480,13 +489,18 @@ def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, occ, o):
     np.minimum.at(ceil, kb[ok], rh[ok])
     has = np.isfinite(ceil)
     fr = {"ceiling": float(has.mean())}
-    if not has.any():
-        return fr | {"left": 0.0, "right": 0.0}
     sb, sd, sj, sc = side
     h_bin_m = occ.h_bin_m
     kb_side = np.floor(((sb + 0.5) * occ.side_bin_m - s0) / blk).astype(np.int64)   # by the bin's middle
     m = (kb_side >= 0) & (kb_side < nblk)
     kb_side, sd, sj, sc = kb_side[m], sd[m], sj[m].astype(np.int64), sc[m]
+    # blocks a profile scan swept (its road points): a block between two
+    # scans at speed, or of a lost scan, says nothing about the walls
+    road = sd == 0
+    if road.any():
+        has &= np.bincount(kb_side[road], minlength=nblk) > 0
+    if not has.any():
+        return fr | {"left": 0.0, "right": 0.0}
     j_lo = int(np.ceil(o["wall_lo_m"] / h_bin_m - 1e-9))
     top = np.where(has, ceil - o["wall_below_ceiling_m"], 0.0)
     j_hi = np.maximum(np.floor(top / h_bin_m + 1e-9).astype(np.int64), j_lo + 3)   # bands j_lo .. j_hi - 1

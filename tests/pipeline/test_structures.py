@@ -103,7 +103,8 @@ def _survey(parts, step=0.5, rng=None, scan_pts=40):
     - ("deck", s0, s1, h, v0, v1): underside at h over v0..v1,
     - ("wall", s0, s1, side, d, top): a wall d m beyond the border of side
       (+1 left, -1 right) from the ground up to ``top``,
-    - ("verge", s0, s1): the ground beside the road, on both sides.
+    - ("verge", s0, s1): the ground beside the road, on both sides,
+    - ("road", s0, s1): the road surface (where a profile scan swept).
 
     Returns the overhead points (s, h, v) and the points beside
     (s, v, h, coef, left, right) for find_structures."""
@@ -128,7 +129,13 @@ def _survey(parts, step=0.5, rng=None, scan_pts=40):
             s = np.repeat(scans, hh.size)
             bs.append(s)
             bh.append(np.tile(hh, scans.size) + rng.normal(0, 0.01, s.size))
-            bv.append(np.full(s.size, (ROAD_L + d) if side > 0 else (ROAD_R - d)))
+            bv.append(np.full(s.size, (ROAD_L + d) if side > 0 else (ROAD_R - d))
+                      + rng.normal(0, 0.012, s.size))
+        elif kind == "road":
+            v = np.linspace(ROAD_R, ROAD_L, 60)
+            bs.append(np.repeat(scans, v.size))
+            bv.append(np.tile(v, scans.size))
+            bh.append(rng.normal(0.0, 0.01, v.size * scans.size))
         elif kind == "verge":
             d = np.arange(0.0, 5.0, 0.1)
             for v in (ROAD_L + d, ROAD_R - d):
@@ -278,3 +285,24 @@ def test_furniture_next_to_a_structure_is_not_part_of_it():
     skew += [("deck", 103.0, 112.0, 5.5, -5.5, 5.5)]
     st = _kinds(skew, step=0.1)
     assert len(st) == 1 and abs(st[0]["start_chainage_m"] - 100.0) < 0.05
+
+
+def test_walls_at_the_border_and_scans_far_apart():
+    """A tunnel wall standing right at the road's outermost point (its face
+    5 cm inside it: the road fit's last point lies a little into the wall's
+    foot), and profile scans 1.7 m apart (a lost scan
+    at speed) under a ceiling the detail scanner saw all along: a tunnel.
+    The blocks between scans say nothing about the walls (no road points
+    there either)."""
+    ceiling = [("deck", 100.0, 180.0, 5.0, -5.5, 5.5)]
+    at_border = [("wall", 100.0, 180.0, side, -0.05, 5.0) for side in (1, -1)]
+    assert [x["kind"] for x in _kinds(ceiling + at_border)] == ["tunnel"]
+    s, h, v, _ = _survey(ceiling, step=0.1)
+    _, _, _, beside = _survey(at_border + [("road", 100.0, 180.0)], step=1.7)
+    inroad = (v <= ROAD_L) & (v >= ROAD_R)
+    st = find_structures(s[inroad], h[inroad], v=v[inroad], wide=(s, v, h), beside=beside)
+    assert [x["kind"] for x in st] == ["tunnel"], st[0]["wall_frac"]
+    # the same scans without the walls: a bridge
+    _, _, _, beside = _survey([("road", 100.0, 180.0)], step=1.7)
+    st = find_structures(s[inroad], h[inroad], v=v[inroad], wide=(s, v, h), beside=beside)
+    assert [x["kind"] for x in st] == ["bridge"]
