@@ -20,9 +20,9 @@ The kind follows from what is over the road and what is beside it (the
 profile scanner's points beyond the road's borders, up to ``side_reach_m``
 out, binned by chainage and height: :meth:`Occupancy.add_beside`).  Along
 the structure, in blocks of ``wall_block_m`` where its underside was seen
-and a profile scan swept the road, a side is *walled* when its points fill (``wall_fill``) the height bands
-from ``wall_lo_m`` up to half a metre below the lowest underside there:
-a wall from the ground to the ceiling.  A guard rail or a noise barrier
+and a profile scan swept the road, a side is *walled* when its points fill
+(``wall_fill``) the height bands from ``wall_lo_m`` up to half a metre
+below the lowest underside there: a wall from the ground to the ceiling.  A guard rail or a noise barrier
 does not reach the ceiling; a pier does, but only for a block or two.
 
 - ``tunnel``  a continuous ceiling with walls on both sides for most of its
@@ -78,10 +78,10 @@ class Occupancy:
     lowest and highest chainage, lowest raw height; per (chainage bin,
     0.5 m lateral bin) of the points for the vault test: count and lowest
     raw height, and of the points above the road (the span across it):
-    count; per (chainage bin, side, height
-    band ``h_bin_m``) of the points beside the road (:meth:`add_beside`):
-    count (chainage bins of ``side_bin_m``).  ``unseen`` names the sides ("left", "right") the profile scanner
-    never sees.
+    count; per (chainage bin of ``side_bin_m``, side, height band
+    ``h_bin_m``) of the points beside the road (:meth:`add_beside`): count.
+    ``unseen`` names the sides ("left", "right") the profile scanner never
+    sees.
     """
 
     def __init__(self, bin_m: float = DEFAULTS["bin_m"], v_bin_m: float = 0.5,
@@ -92,7 +92,7 @@ class Occupancy:
         self.v_bin_m = float(v_bin_m)
         self.h_bin_m = float(h_bin_m)
         self.side_reach_m = float(side_reach_m)
-        self._n_bands = int(np.ceil(10.0 / self.h_bin_m))   # beside the road: bands up to 10 m (the last holds all above)
+        self._n_bands = int(np.ceil(10.0 / self.h_bin_m))   # bands up to 10 m (the last: all above)
         self._road = []      # (bin, count, smin, smax, hmin) per add
         self._wide = []      # (bin, vbin, count, hmin) per add
         self._roadv = []     # (bin, vbin, count) of the points above the road, per add
@@ -106,9 +106,10 @@ class Occupancy:
         section (``coef`` (N, 3): road height c0 + c1 v + c2 v^2; road borders
         ``left``, ``right`` (N,)).  Points beyond a border by at most
         ``side_reach_m`` (or inside it by ``side_inset_m``) count, with
-        their height above the road at that border; points on the road surface (within 0.3 m of it) count as side
-        0 (where a profile scan swept); the others (far out, above the road,
-        no section) are ignored."""
+        their height above the road at that border; points on the road
+        surface (within 0.3 m of it) count as side 0 (where a profile scan
+        swept); the others (far out, above the road, no section) are
+        ignored."""
         self.beside = True
         v = np.asarray(v, float)
         if v.size == 0:
@@ -345,8 +346,8 @@ def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None, b
     -------
     list of dict
         ``start_chainage_m``, ``end_chainage_m``, ``kind``, ``n_points``,
-        ``lowest_raw_m``, ``vaulted``, ``walled`` per structure, in chainage
-        order.
+        ``lowest_raw_m``, ``vaulted``, ``walled`` (None: not judged),
+        ``wall_frac``, ``span_m`` per structure, in chainage order.
     """
     o = dict(DEFAULTS)
     o.update(opts or {})
@@ -385,7 +386,7 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
     for a, e in zip(starts, ends, strict=False):      # one iteration per structure
         if rvb.size:
             # street furniture at either end (a lamp arm a few metres before
-            # a bridge) is not part of the structure, and no lane is measured under it
+            # a bridge) is not part of the structure: no lane is measured under it
             a, e = _trim_furniture(occ_bins, a, e, (rvb, rvc, rvcnt), occ.v_bin_m, b, o)
         # a bin right at either end holding a pair of points is the
         # structure's edge (a sign panel's bottom cut by two beams of one
