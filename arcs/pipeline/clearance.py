@@ -925,8 +925,8 @@ class Analyser:
                 with np.errstate(invalid="ignore"):
                     over = ok & (hov >= o["h_min_m"]) & (hov <= o["h_max_m"]) & (cv <= le + m) & (cv >= rt - m)
                 _set_flat(c.cls, fl[over], CLS_OVERHEAD)
-                bes = ok & ccore[ri]      # beside the road: walls, piers (the structures' kinds)
-                self.occ.add_beside(csh[bes], cv[bes], ch[bes], cr[bes], le[bes], rt[bes])
+                # beside the road: walls, piers (the structures' kinds)
+                self.occ.add_beside(csh, cv, ch, cr, le, rt, mask=ok & ccore[ri])
                 rec = over & ccore[ri]
                 n_rec = int(np.count_nonzero(rec))
                 if n_rec:

@@ -100,48 +100,30 @@ class Occupancy:
         self.beside = False  # add_beside was called: the sides are known
         self.unseen: tuple[str, ...] = ()
 
-    def add_beside(self, s, v, h, coef, left, right) -> None:
+    def add_beside(self, s, v, h, coef, left, right, mask=None) -> None:
         """Add the points of profile scans beside the road: chainage ``s``,
         lateral ``v`` and height ``h`` above the path, with their scan's road
         section (``coef`` (N, 3): road height c0 + c1 v + c2 v^2; road borders
-        ``left``, ``right`` (N,)).  Points beyond a border by at most
-        ``side_reach_m`` (or inside it by ``side_inset_m``) count, with
-        their height above the road at that border; points on the road
-        surface (within 0.3 m of it) count as side 0 (where a profile scan
-        swept); the others (far out, above the road, no section) are
-        ignored."""
+        ``left``, ``right`` (N,)); only those of ``mask`` if given.  Points
+        beyond a border by at most ``side_reach_m`` (or inside it by
+        ``side_inset_m``: a wall standing at the border has its points on
+        either side of the road's outermost point) count, with their height
+        above the road at that border; points on the road surface (within
+        0.3 m of it) count as side 0 (where a profile scan swept); the others
+        (far out, above the road, no section) are ignored.  One compiled
+        pass, no copies."""
         self.beside = True
-        v = np.asarray(v, float)
-        if v.size == 0:
+        s = np.ascontiguousarray(s, float)
+        if s.size == 0:
             return
-        coef = np.asarray(coef, float).reshape(-1, 3)
-        left = np.asarray(left, float)
-        right = np.asarray(right, float)
-        with np.errstate(invalid="ignore"):
-            d_l = v - left
-            d_r = right - v
-            # a wall standing at the border: its points lie on either side of
-            # the road's outermost point (their noise), count them all
-            inset = np.minimum(self.side_inset_m, 0.25 * (left - right))
-            side = np.where(d_l > -inset, 1, np.where(d_r > -inset, -1, 0))
-            d = np.where(side > 0, d_l, d_r)
-            vb = np.where(side > 0, left, np.where(side < 0, right, v))
-            hr = coef[:, 0] + coef[:, 1] * vb + coef[:, 2] * vb * vb
-            hh = np.asarray(h, float) - hr
-            on_road = (side == 0) & (np.abs(hh) <= 0.3)
-            keep = (((side != 0) & (d <= self.side_reach_m) & (hh >= 0)) | on_road) & np.isfinite(hh)
-        if not keep.any():
-            return
-        b = np.floor(np.asarray(s, float)[keep] / self.side_bin_m).astype(np.int64)
-        j = np.clip(np.floor(hh[keep] / self.h_bin_m).astype(np.int64), 0, self._n_bands - 1)
-        b0 = int(b.min())
-        key = ((b - b0) * 3 + (side[keep] + 1)) * self._n_bands + j
-        cnt = np.bincount(key)
-        nz = np.flatnonzero(cnt)
-        j = nz % self._n_bands
-        bs = nz // self._n_bands
-        self._side.append((bs // 3 + b0, (bs % 3 - 1).astype(np.int8),
-                           j.astype(np.int8), cnt[nz].astype(np.int32)))
+        mask = np.ones(s.size, np.bool_) if mask is None else np.ascontiguousarray(mask, np.bool_)
+        out = _beside_kernel(s, np.ascontiguousarray(v, float), np.ascontiguousarray(h, float),
+                             np.ascontiguousarray(np.asarray(coef, float).reshape(-1, 3)),
+                             np.ascontiguousarray(left, float), np.ascontiguousarray(right, float), mask,
+                             self.side_bin_m, self.h_bin_m, self._n_bands, self.side_reach_m,
+                             self.side_inset_m)
+        if out[0].size:
+            self._side.append(out)
         if len(self._side) >= 32:
             self.side_cells()        # merged now and then: a long drive's cells stay few
 
@@ -316,6 +298,59 @@ def _occupancy_kernel(s_base, ds, h, v, inroad, bin_m, v_bin_m):
     rz = np.flatnonzero(rcnt)
     roadv = (rz // nc + b0, rz % nc + c0, rcnt[rz])
     return road, wide, roadv
+
+
+@njit(cache=True)
+def _beside_kernel(s, v, h, coef, left, right, mask, side_bin_m, h_bin_m, n_bands, reach, inset_m):
+    """Occupancy.add_beside's cells in one pass: (side bin, side, band, count)."""
+    n = s.size
+    side = np.zeros(n, np.int8)
+    keep = np.zeros(n, np.bool_)
+    band = np.zeros(n, np.int64)
+    b_lo = np.inf
+    b_hi = -np.inf
+    for i in range(n):
+        if not mask[i]:
+            continue
+        lf = left[i]
+        rt = right[i]
+        if not (lf == lf and rt == rt and h[i] == h[i]):
+            continue
+        inset = min(inset_m, 0.25 * (lf - rt))
+        d_l = v[i] - lf
+        d_r = rt - v[i]
+        if d_l > -inset:
+            k, d, vb = 1, d_l, lf
+        elif d_r > -inset:
+            k, d, vb = -1, d_r, rt
+        else:
+            k, d, vb = 0, 0.0, v[i]
+        hh = h[i] - (coef[i, 0] + coef[i, 1] * vb + coef[i, 2] * vb * vb)
+        if k == 0:
+            if abs(hh) > 0.3:
+                continue
+        elif d > reach or hh < 0:
+            continue
+        j = int(np.floor(max(hh, 0.0) / h_bin_m))
+        side[i] = k
+        band[i] = min(j, n_bands - 1)
+        keep[i] = True
+        b = np.floor(s[i] / side_bin_m)
+        b_lo = min(b_lo, b)
+        b_hi = max(b_hi, b)
+    if not b_lo <= b_hi:
+        z = np.zeros(0, np.int64)
+        return z, np.zeros(0, np.int8), np.zeros(0, np.int8), np.zeros(0, np.int32)
+    nb = int(b_hi - b_lo) + 1
+    cnt = np.zeros(nb * 3 * n_bands, np.int32)
+    for i in range(n):
+        if keep[i]:
+            b = int(np.floor(s[i] / side_bin_m) - b_lo)
+            cnt[(b * 3 + side[i] + 1) * n_bands + band[i]] += 1
+    nz = np.flatnonzero(cnt)
+    bs = nz // n_bands
+    return (bs // 3 + np.int64(b_lo), (bs % 3 - 1).astype(np.int8), (nz % n_bands).astype(np.int8),
+            cnt[nz])
 
 
 def find_structures(s, clear_raw, opts: dict | None = None, v=None, wide=None, beside=None):

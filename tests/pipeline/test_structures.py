@@ -306,3 +306,37 @@ def test_walls_at_the_border_and_scans_far_apart():
     _, _, _, beside = _survey([("road", 100.0, 180.0)], step=1.7)
     st = find_structures(s[inroad], h[inroad], v=v[inroad], wide=(s, v, h), beside=beside)
     assert [x["kind"] for x in st] == ["bridge"]
+
+
+def test_beside_mask_equals_selection_and_chunks_merge():
+    """add_beside with a mask gives the cells of the selected points; cells
+    of several chunks merge to those of one (the Analyser feeds chunks)."""
+    from arcs.pipeline.structures import Occupancy
+
+    rng = np.random.default_rng(5)
+    n = 30000
+    s = rng.uniform(0, 100, n)
+    v = rng.uniform(-12, 12, n)
+    h = rng.uniform(-0.5, 9, n)
+    coef = np.c_[rng.normal(0, 0.05, n), np.full(n, 0.02), np.zeros(n)]
+    left, right = np.full(n, 5.0), np.full(n, -6.0)
+    sel = rng.random(n) < 0.7
+    a, b, c = Occupancy(), Occupancy(), Occupancy()
+    a.add_beside(s, v, h, coef, left, right, mask=sel)
+    b.add_beside(s[sel], v[sel], h[sel], coef[sel], left[sel], right[sel])
+    for part in np.array_split(np.flatnonzero(sel), 40):
+        c.add_beside(s[part], v[part], h[part], coef[part], left[part], right[part])
+    ca, cb, cc = a.side_cells(), b.side_cells(), c.side_cells()
+    assert ca[0].size > 100 and set(np.unique(ca[1])) == {-1, 0, 1}
+    for x, y, z in zip(ca, cb, cc, strict=True):
+        assert np.array_equal(x, y) and np.array_equal(x, z)
+    # what counts: beyond a border (or 0.3 m inside it) up to 5 m out and
+    # above the road there; on the road, within 0.3 m of its surface
+    road = lambda x: coef[:, 0] + coef[:, 1] * x  # noqa: E731
+    lf = (v > 4.7) & (v <= 10.0) & (h >= road(5.0))
+    rt = (v < -5.7) & (v >= -11.0) & (h >= road(-6.0))
+    on = (v <= 4.7) & (v >= -5.7) & (np.abs(h - road(v)) <= 0.3)
+    side, n_cell = ca[1], ca[3]
+    assert n_cell[side == 1].sum() == np.count_nonzero(sel & lf)
+    assert n_cell[side == -1].sum() == np.count_nonzero(sel & rt)
+    assert n_cell[side == 0].sum() == np.count_nonzero(sel & on)
