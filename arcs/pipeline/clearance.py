@@ -1102,6 +1102,21 @@ class Analyser:
         self.seen_tree = cKDTree(np.c_[r_sh, r_v]) if r_sh.size else None
         self.road_pts = (r_sh, r_v, r_h)
         self._blind_trees.pop("road", None)
+        # the scanned road that may stand for the road beside the blind
+        # sector: not more than anchor_beyond_m beyond the road's border (a
+        # verge, a kerb, the foot of a pier is not the road the lanes lie on)
+        lm = getattr(self, "lane_model", None)
+        keep = np.ones(r_sh.size, bool)
+        if lm is not None and r_sh.size:
+            b = lm.bounds[lm.row(r_sh)]               # left border first, NaN last
+            nb = np.sum(np.isfinite(b), axis=1)
+            b_left = b[:, 0]
+            b_right = b[np.arange(b.shape[0]), np.maximum(nb - 1, 0)]
+            with np.errstate(invalid="ignore"):       # no border known (NaN): kept
+                keep = ~((r_v > b_left + o["anchor_beyond_m"]) | (r_v < b_right - o["anchor_beyond_m"]))
+        self._side_pts = (r_sh[keep], r_v[keep], r_h[keep])
+        self._blind_trees.pop("side", None)
+        self._blind_trees.pop("side_slope", None)
 
     # ------------------------------------------------------------------
     def road_at(self, sh, v):
@@ -1135,102 +1150,88 @@ class Analyser:
             gap = np.minimum(gap, self.wheel_tree.query(np.c_[sh, v])[0])
         return h, se, gap
 
-    def _blind_tree(self, which, pts):
+    def _blind_tree(self, which, pts, rad_v=None, rad_s=None):
         """The tree local_fit would build over ``pts`` for the blind-sector
-        anchors (built once per survey, not once per call)."""
+        fits, radii ``rad_s`` (default road_rad_s) along and ``rad_v``
+        (default 2 road_rad_v) across (built once per survey or structure,
+        not once per call)."""
         from scipy.spatial import cKDTree
 
         trees = self._blind_trees
         if which not in trees:
             p_s, p_v = pts[0], pts[1]
             o = self.o
-            trees[which] = cKDTree(np.c_[np.asarray(p_s) / o["road_rad_s"],
-                                         np.asarray(p_v) / (o["road_rad_v"] * 2)]) if len(p_s) else None
+            rv = o["road_rad_v"] * 2 if rad_v is None else rad_v
+            rs = o["road_rad_s"] if rad_s is None else rad_s
+            trees[which] = cKDTree(np.c_[np.asarray(p_s) / rs, np.asarray(p_v) / rv]) if len(p_s) else None
         return trees[which]
 
     def _road_blind(self, sh, v):
-        """Road height where the profile scanner did not see the road.
+        """Road height where the profile scanner did not see the road: (h, se).
 
-        Piecewise linear across the road through four anchors of the
-        cross-section: the innermost scanned road on either side of the blind
-        sector and the two wheel contacts (from the trajectory); each anchor
-        is itself a local fit.  Outside the anchors: the nearest segment
-        extended.
+        Per cross-section, the shapes a carriageway can have (one-way
+        crossfall, a crown anywhere in the blind sector, a rounded crown:
+        :class:`arcs.pipeline.road.BlindShapes`) fitted to what is known
+        there: the scanned road on either side of the blind sector (its
+        height and slope over ``side_span_m``, not beyond the road's border
+        by more than ``anchor_beyond_m``) and the wheel contacts from the
+        trajectory (their mean height within the body's bounce, their slope
+        within its roll).  The road is the highest admissible shape, its
+        error covers the spread of the admissible ones.  A side the scanner
+        cannot see (its mounting) or where the scanned ground lies beyond
+        the road's border gives nothing: there the plane through the other
+        side and the wheels serves, extended.
         """
-        o = self.o
-        xs = self.xs_arrays
+        sh = np.asarray(sh, float)
+        v = np.asarray(v, float)
         r = self.lane_model.row(sh)
+        ur, inv = np.unique(r, return_inverse=True)
+        shapes = self._blind_shapes(ur)
+        return shapes.at(inv, v)
+
+    def _blind_shapes(self, rows) -> _road.BlindShapes:
+        """The blind-sector shapes of the cross-sections ``rows`` (see _road_blind)."""
+        o = self.o
+        B = _road.BLIND
+        xs = self.xs_arrays
+        sh = xs["sh"][rows]
+        e_r = np.asarray(xs["blind_lo"][rows], float).copy()
+        e_l = np.asarray(xs["blind_hi"][rows], float).copy()
         tw = 0.5 * o["track_m"]
-        anchors = np.stack([xs["blind_lo"][r] - 0.05, np.full(sh.size, -tw),
-                            np.full(sh.size, tw), xs["blind_hi"][r] + 0.05], axis=1)
-        # a side the scanner cannot see has no road anchor: beyond the
-        # wheels the road there is the wheel contacts' line extended (the
-        # road under the wheels), met with the scanned road beyond the
-        # other wheel
-        far = np.zeros(4, bool)
+        n = rows.size
+        obs = np.full((n, 6), np.nan)
+        se = np.full((n, 6), np.nan)
+        half = 0.5 * B["side_span_m"]
         unseen = self.unseen_sides or ()
-        if "right" in unseen:
-            anchors[:, 0], far[0] = -1e6, True
-            anchors[:, 3] = np.maximum(anchors[:, 3], tw + 0.1)
-        if "left" in unseen:
-            anchors[:, 3], far[3] = 1e6, True
-            anchors[:, 0] = np.minimum(anchors[:, 0], -tw - 0.1)
-        anchors.sort(axis=1)
-        ah = np.empty_like(anchors)
-        ase = np.empty_like(anchors)
-        for k in range(anchors.shape[1]):       # four anchors, each vectorised
-            which = "wheel" if k in (1, 2) else "road"
-            pts = self.wheel_pts if which == "wheel" else self.road_pts
-            if far[k]:
-                ah[:, k], ase[:, k] = np.nan, np.nan
+        side_pts = self._side_pts
+        c_r, c_l = e_r - half, e_l + half
+        for c, cols, name in ((c_r, (_road.OBS_HR, _road.OBS_GR), "right"),
+                              (c_l, (_road.OBS_HL, _road.OBS_GL), "left")):
+            if name in unseen or not len(side_pts[0]):
                 continue
-            hk, sek, _, _ = _road.local_fit(sh, anchors[:, k], *pts, o["road_rad_s"],
+            h, hse, _nn, _rms = _road.local_fit(
+                sh, c, *side_pts, o["road_rad_s"], half, self.sigma_road_pt,
+                tree=self._blind_tree("side", side_pts, half), k_up=4, k_down=4, iters=8,
+                min_n=B["side_min_pts"])
+            _a, _ase, _nn, _rms, g, gse = _road.local_fit(
+                sh, c, *side_pts, B["slope_rad_s_m"], half, self.sigma_road_pt,
+                tree=self._blind_tree("side_slope", side_pts, half, B["slope_rad_s_m"]), k_up=4,
+                k_down=4, iters=8, min_n=B["side_min_pts"], full=True)
+            obs[:, cols[0]], se[:, cols[0]] = h, np.hypot(hse, B["se_h_floor_m"])
+            obs[:, cols[1]], se[:, cols[1]] = g, np.hypot(gse, B["se_g_floor"])
+        wh = []
+        for vw in (-tw, tw):
+            hk, sek, _, _ = _road.local_fit(sh, np.full(n, vw), *self.wheel_pts, o["road_rad_s"],
                                              o["road_rad_v"] * 2, self.sigma_road_pt,
-                                             tree=self._blind_tree(which, pts), k_up=3, k_down=3,
-                                             min_n=2)
-            ah[:, k], ase[:, k] = hk, sek
-        # scanned road well beyond the road's border (the verge, a kerb, the
-        # foot of a pier) is not the road the vehicle's lane lies on: there
-        # the wheel contacts' line extended serves (the vehicle's lane is
-        # between its wheels and the border)
-        b = self.lane_model.bounds[r]              # left border first, NaN last
-        b_right = b[np.arange(b.shape[0]), np.maximum(np.sum(np.isfinite(b), axis=1) - 1, 0)]
-        with np.errstate(invalid="ignore"):        # no border known (NaN): kept
-            beyond = ((anchors > b[:, :1] + o["anchor_beyond_m"])
-                      | (anchors < b_right[:, None] - o["anchor_beyond_m"]))
-        beyond[:, 1:3] = False
-        ah[beyond], ase[beyond] = np.nan, np.nan
-        # the trajectory's reference point rides with the body (bounce of a
-        # few mm) while the scanned road is placed from the same scan as the
-        # underside: shift the wheel anchors to meet the scanned road at the
-        # blind-sector edges, keep their across-slope (the vehicle's roll)
-        slope_w = (ah[:, 2] - ah[:, 1]) / np.maximum(anchors[:, 2] - anchors[:, 1], 1e-3)
-        with np.errstate(invalid="ignore"):
-            dl = ah[:, 0] - (ah[:, 1] + slope_w * (anchors[:, 0] - anchors[:, 1]))
-            dr = ah[:, 3] - (ah[:, 1] + slope_w * (anchors[:, 3] - anchors[:, 1]))
-            delta = np.nanmean(np.stack([dl, dr]), axis=0)
-            mis = 0.5 * np.abs(dl - dr)          # the edges disagree: crown, ruts
-        delta = np.where(np.isfinite(delta), delta, 0.0)
-        mis = np.where(np.isfinite(mis), mis, 0.0)
-        ah[:, 1] += delta
-        ah[:, 2] += delta
-        ase[:, 1] = np.hypot(ase[:, 1], mis)
-        ase[:, 2] = np.hypot(ase[:, 2], mis)
-        out = np.full(sh.size, np.nan)
-        se = np.full(sh.size, np.nan)
-        seg = np.clip(np.sum(anchors < v[:, None], axis=1) - 1, 0, anchors.shape[1] - 2)
-        rows = np.arange(sh.size)
-        for _step in range(anchors.shape[1] - 1):    # fall back to the next segment if an anchor is missing
-            i0, i1 = np.clip(seg, 0, 2), np.clip(seg + 1, 1, 3)
-            v0, v1 = anchors[rows, i0], anchors[rows, i1]
-            h0, h1 = ah[rows, i0], ah[rows, i1]
-            w = np.clip((v - v0) / np.maximum(v1 - v0, 1e-3), -1.0, 2.0)
-            val = h0 + w * (h1 - h0)
-            e = np.hypot(ase[rows, i0] * (1 - np.clip(w, 0, 1)), ase[rows, i1] * np.clip(w, 0, 1))
-            fill = ~np.isfinite(out) & np.isfinite(val)
-            out[fill], se[fill] = val[fill], e[fill]
-            seg = np.where(seg >= 1, seg - 1, seg + 1)
-        return out, se
+                                             tree=self._blind_tree("wheel", self.wheel_pts), k_up=3,
+                                             k_down=3, min_n=2)
+            wh.append((hk, sek))
+        (h_r, s_r), (h_l, s_l) = wh
+        obs[:, _road.OBS_MW] = 0.5 * (h_r + h_l)
+        se[:, _road.OBS_MW] = np.sqrt(B["bounce_m"] ** 2 + 0.25 * (s_r ** 2 + s_l ** 2))
+        obs[:, _road.OBS_SW] = (h_l - h_r) / (2 * tw)
+        se[:, _road.OBS_SW] = np.sqrt(B["roll"] ** 2 + (s_r ** 2 + s_l ** 2) / (2 * tw) ** 2)
+        return _road.BlindShapes(e_r, e_l, c_r, c_l, tw, obs, se)
 
     def _reach(self, role: str | None = None) -> float:
         """How far along the drive a query into a sensor's neighbour index

@@ -50,6 +50,11 @@ class Scene:
     # (y, slope): right of y the ground rises by slope per m (a verge, an
     # embankment, the foot of a pier beside the road)
     verge: tuple | None = None
+    # (y, fall, round_m): a crown, the crest at y, the road falling by
+    # ``fall`` per m on either side of it (on top of ``crossfall``), rounded
+    # by a parabola within round_m of the crest (0: two planes meeting);
+    # the vehicle then rides on its wheels' contacts (track 1.6 m)
+    crown: tuple | None = None
     seed: int = 1
     f_profile: float = 50.0
     f_detail: float = 300.0
@@ -63,7 +68,27 @@ def road_z(sc: Scene, x, y):
             z = z - sc.rut_depth * np.exp(-0.5 * ((y - c) / 0.25) ** 2)
     if sc.verge is not None:
         z = z + sc.verge[1] * np.maximum(sc.verge[0] - np.asarray(y, float), 0.0)
+    if sc.crown is not None:
+        yc, fall, rnd = (tuple(sc.crown) + (0.0,))[:3]
+        d = np.abs(np.asarray(y, float) - yc)
+        if rnd > 0:
+            d = np.where(d < rnd, 0.5 * (d * d / rnd + rnd), d)
+        z = z - fall * d
     return z
+
+
+_TRACK = 1.6
+
+
+def _pose(sc: Scene, x, y):
+    """Height of the vehicle's reference point and its roll at (x, y): on a
+    plane the road there and the crossfall; on a crown the wheel contacts'
+    chord (the axle rides on the wheels)."""
+    if sc.crown is None:
+        return road_z(sc, x, y), np.arctan(sc.crossfall)
+    zl = road_z(sc, x, np.asarray(y, float) + 0.5 * _TRACK)
+    zr = road_z(sc, x, np.asarray(y, float) - 0.5 * _TRACK)
+    return 0.5 * (zl + zr), np.arctan((zl - zr) / _TRACK)
 
 
 def path_y(sc: Scene, x):
@@ -95,12 +120,12 @@ def _trajectory(sc: Scene):
     t = np.arange(0, sc.length_m / sc.speed, 0.005)
     x = sc.speed * t
     y = path_y(sc, x)
-    z = road_z(sc, x, y)   # reference point on the ground (crossfall at y)
+    z, r = _pose(sc, x, y)   # reference point on the ground (crossfall at y)
     pos = np.c_[x, y, z]
     d = np.r_[0, np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))]
     # the vehicle rolls with the crossfall (its wheels are on the road)
-    r = np.arctan(sc.crossfall)
-    quat = np.tile([np.sin(r / 2), 0.0, 0.0, np.cos(r / 2)], (t.size, 1))
+    r = np.broadcast_to(r, t.shape)
+    quat = np.c_[np.sin(r / 2), np.zeros(t.size), np.zeros(t.size), np.cos(r / 2)]
     return Trajectory(t=t, pos=pos, quat=quat, chainage=d, speed=np.full(t.size, sc.speed))
 
 
@@ -111,16 +136,25 @@ def _scan(sc: Scene, rng, traj, sensor, role, lever, f, phi_deg, rmax, noise):
     tb = t0[:, None] + (phi - phi[0])[None, :] / (2 * np.pi) / f
     x_ref = sc.speed * tb
     y_ref = path_y(sc, x_ref)
-    cr, sr = np.cos(np.arctan(sc.crossfall)), np.sin(np.arctan(sc.crossfall))
+    z_ref, roll = _pose(sc, x_ref, y_ref)
+    cr, sr = np.cos(roll), np.sin(roll)
     ox = x_ref + lever[0]
     oy = y_ref + cr * lever[1] - sr * lever[2]
-    oz = road_z(sc, x_ref, y_ref) + sr * lever[1] + cr * lever[2]
+    oz = z_ref + sr * lever[1] + cr * lever[2]
     by, bz = -np.cos(phi), np.sin(phi)          # vehicle frame beam direction
-    dy = (cr * by - sr * bz)[None, :] * np.ones((S, 1))
-    dz = (sr * by + cr * bz)[None, :] * np.ones((S, 1))
+    dy = np.broadcast_to(cr * by - sr * bz, (S, B))
+    dz = np.broadcast_to(sr * by + cr * bz, (S, B))
     # road: plane z = g x + c y (x constant along the beam)
     with np.errstate(divide="ignore", invalid="ignore"):
         r_road = (sc.grade * ox + sc.crossfall * oy - oz) / (dz - sc.crossfall * dy)
+        if sc.crown is not None:
+            # the crowned surface: Newton steps along the beam from the plane
+            for _ in range(6):
+                rr = np.where(np.isfinite(r_road) & (r_road > 0), r_road, 1.0)
+                yy = oy + rr * dy
+                f = oz + rr * dz - road_z(sc, ox, yy)
+                slope = (road_z(sc, ox, yy + 1e-4) - road_z(sc, ox, yy - 1e-4)) / 2e-4
+                r_road = np.where(np.isfinite(r_road), rr - f / (dz - slope * dy), r_road)
     r_road = np.where(r_road > 0, r_road, np.inf)
     # underside: iterate on the height at the hit
     r_up = np.full((S, B), np.inf)

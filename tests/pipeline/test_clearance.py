@@ -68,7 +68,9 @@ def test_a_rising_verge_beside_the_blind_sector_does_not_lift_the_road_of_the_la
     res, truth, _ = _run(sc)
     got = _check_against_truth(res, truth)
     assert got[2]["road_seen"] < 0.5          # the lane driven: its road not scanned
-    assert got[2]["uncertainty_m"] < 0.01
+    # the verge adds nothing (a verge taken for the road read 19 mm); what
+    # is left is the road extrapolated from one side and the wheels' roll
+    assert got[2]["uncertainty_m"] < 0.015
 
 
 def test_low_girder_minimum_found_where_it_is():
