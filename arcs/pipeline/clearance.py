@@ -1150,6 +1150,30 @@ class Analyser:
             gap = np.minimum(gap, self.wheel_tree.query(np.c_[sh, v])[0])
         return h, se, gap
 
+    @staticmethod
+    def _candidates(ov, ck, n, strip_m: float = 0.25, per_strip: int = 10):
+        """The points ``ck`` whose underside gets a fit: the ``n`` lowest
+        quick heights above the road (``hq``, over the scan's road line),
+        and the ``per_strip`` lowest of every ``strip_m`` strip across.
+
+        The road line is straight; the road under the vehicle need not be
+        (a crown's crest stands 2-5 cm above the line through the road
+        seen beside it): under a level underside the lowest quick heights
+        all lie where the road meets the line, and the true minimum, over
+        the crest, is among none of them.  Within a narrow strip across
+        the line's error is nearly constant."""
+        nc = min(n, ck.size)
+        if nc == 0:
+            return ck
+        hq = ov["hq"][ck]
+        low = ck[np.argpartition(hq, nc - 1)[:nc]]
+        strip = np.floor(np.asarray(ov["v"][ck], float) / strip_m).astype(np.int64)
+        order = np.lexsort((hq, strip))
+        st = strip[order]
+        first = np.r_[0, np.flatnonzero(np.diff(st)) + 1]
+        rank = np.arange(order.size) - np.repeat(first, np.diff(np.r_[first, order.size]))
+        return np.union1d(low, ck[order[rank < per_strip]])
+
     def _blind_tree(self, which, pts, rad_v=None, rad_s=None):
         """The tree local_fit would build over ``pts`` for the blind-sector
         fits, radii ``rad_s`` (default road_rad_s) along and ``rad_v``
@@ -1211,12 +1235,12 @@ class Analyser:
                 continue
             h, hse, _nn, _rms = _road.local_fit(
                 sh, c, *side_pts, o["road_rad_s"], half, self.sigma_road_pt,
-                tree=self._blind_tree("side", side_pts, half), k_up=4, k_down=4, iters=8,
+                tree=self._blind_tree("side", side_pts, half), k_up=4, k_down=4, iters=8, widen=4.0, ridge=1e-3,
                 min_n=B["side_min_pts"])
             _a, _ase, _nn, _rms, g, gse = _road.local_fit(
                 sh, c, *side_pts, B["slope_rad_s_m"], half, self.sigma_road_pt,
                 tree=self._blind_tree("side_slope", side_pts, half, B["slope_rad_s_m"]), k_up=4,
-                k_down=4, iters=8, min_n=B["side_min_pts"], full=True)
+                k_down=4, iters=8, widen=4.0, ridge=1e-3, min_n=B["side_min_pts"], full=True)
             obs[:, cols[0]], se[:, cols[0]] = h, np.hypot(hse, B["se_h_floor_m"])
             obs[:, cols[1]], se[:, cols[1]] = g, np.hypot(gse, B["se_g_floor"])
         wh = []
@@ -1419,8 +1443,7 @@ class Analyser:
             if ck.size == 0:
                 continue
             # candidates: lowest raw clearances (the minimum must be among them)
-            nc = min(o["n_candidates"], ck.size)
-            ck = ck[np.argpartition(ov["hq"][ck], nc - 1)[:nc]]
+            ck = self._candidates(ov, ck, o["n_candidates"])
             picks.append((k, role, pk, ck, along))
         # every query into a sensor's neighbour index (its own fits, the
         # detail scanner's look at the profile candidates) lies within a fit

@@ -392,6 +392,19 @@ class RoadFit:
 
 
 @njit(cache=True)
+def _slope_through_path(w, vv, hh):
+    """Weighted least-squares slope of a line h = c1 v through the path's
+    own place (v = 0, h = 0) over one row's beams."""
+    a = 1e-9
+    b = 0.0
+    for j in range(w.size):
+        if w[j] != 0.0:
+            a += w[j] * vv[j] * vv[j]
+            b += w[j] * vv[j] * hh[j]
+    return b / a
+
+
+@njit(cache=True)
 def _wls_line(w, vv, hh, lo, hi):
     """Weighted least-squares line h = c0 + c1 v over beams [lo, hi) of one
     row (the arithmetic of _batched_fit with k = 2): (c0, c1, ok)."""
@@ -443,9 +456,17 @@ def _classify_kernel(v, h, usable, origin_h, origin_v, has_ov, band_m, tol_m, no
             side_l[j] = (v[r, j] > origin_v[r]) if has_ov else True
         c0 = 0.0
         c1 = 0.0
-        # 1. one robust crossfall line (Tukey biweight, shrinking scale)
+        # 1. one robust crossfall line (Tukey biweight, shrinking scale).
+        # At the wide first scales the line runs through the path's own
+        # place (v = 0, h = 0: the reference point rides on the road, a
+        # crown's chord within a few cm), only its slope fitted: a kerb or
+        # walkway next to the scanner holds more beams than the far road
+        # and would otherwise draw the line onto itself
         for scale in scales:
-            c0, c1, ok = _wls_line(w, vv, hh, 0, B)
+            if scale >= 0.15:
+                c0, c1 = 0.0, _slope_through_path(w, vv, hh)
+            else:
+                c0, c1, ok = _wls_line(w, vv, hh, 0, B)
             for j in range(B):
                 u = (hh[j] - (c0 + c1 * vv[j])) / scale
                 u = min(max(u, -1.0), 1.0)
@@ -500,6 +521,15 @@ def _classify_kernel(v, h, usable, origin_h, origin_v, has_ov, band_m, tol_m, no
                         lf = x
                     if not rt <= x:
                         rt = x
+        # the road under the vehicle is road, seen or not: a side of the
+        # scanner without a road point (a walkway, a wall beside the blind
+        # sector) still holds the blind sector's far edge (its height off
+        # the scanner's lateral)
+        if has_ov and nr >= 5:
+            if not rt < origin_v[r]:
+                rt = origin_v[r] - origin_h[r]
+            if not lf > origin_v[r]:
+                lf = origin_v[r] + origin_h[r]
         left[r] = lf
         right[r] = rt
         lim = -max(noise_below_m, 5 * sg)
@@ -605,7 +635,8 @@ def mark_road(cloud: SensorCloud, fit: RoadFit) -> None:
 
 def local_fit(q_s, q_v, p_s, p_v, p_z, rad_s: float, rad_v: float, sigma: float, *,
               tree=None, k_up: float = 2.5, k_down: float = 4.0, min_n: int = 1,
-              ridge: float = 0.3, iters: int = 3, start=None, full: bool = False):
+              ridge: float = 0.3, iters: int = 3, start=None, full: bool = False,
+              widen: float = 1.0):
     """Robust local plane fit of a surface z(s, v) at query places.
 
     For every query, the points within the ellipse ``(ds/rad_s)^2 +
@@ -629,6 +660,10 @@ def local_fit(q_s, q_v, p_s, p_v, p_z, rad_s: float, rad_v: float, sigma: float,
     start : (Q,) float64, optional
         Where the window starts per query (NaN: the third lowest point).
 
+    widen : float
+        The window of the first fit is this many times wider, narrowing to
+        ``[-k_down, +k_up] sigma`` by the last (a sloping neighbourhood: the
+        level start would cut off its high side and flatten the slope).
     full : bool
         Also return the across slope: ``(a, se, n, rms, c, se_c)`` with
         ``c`` the fitted dz/dv (m/m) and ``se_c`` its standard error.
@@ -684,7 +719,8 @@ def local_fit(q_s, q_v, p_s, p_v, p_z, rad_s: float, rad_v: float, sigma: float,
     w = None
     for it in range(iters + 1):
         res = z - (fit_a[qi] + fit_b[qi] * ds + fit_c[qi] * dv)
-        w = ((res <= k_up * sigma) & (res >= -k_down * sigma)).astype(float)
+        f = widen ** (1.0 - it / iters) if (widen != 1.0 and it < iters) else 1.0
+        w = ((res <= f * k_up * sigma) & (res >= -f * k_down * sigma)).astype(float)
         if it == iters:
             break
         def S(x, w=w):

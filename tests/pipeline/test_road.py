@@ -93,3 +93,26 @@ def test_wheel_points_follow_the_roll():
     assert np.allclose(np.abs(v), 0.8, atol=0.01)
     # on the road: h = crossfall * v relative to the reference point
     assert np.allclose(h, -0.03 * v, atol=0.002)
+
+
+def test_a_walkway_beside_the_scanner_does_not_draw_the_road_line_onto_itself():
+    """A tunnel's walkway (+0.2 m) right beside the blind sector holds more
+    beams than the road beyond the vehicle: the scan's road line still runs
+    through the road the vehicle stands on, not through the walkway (the
+    quick height above the road of every overhead point hangs on it: in a
+    validation tunnel it lay 0.26 m too high over the lane driven, and the
+    lane's lowest part, a jet fan, was never a candidate)."""
+    rng = np.random.default_rng(5)
+    v_walk = np.linspace(-3.4, -2.5, 60)          # dense: close to the scanner
+    v_road = np.linspace(1.9, 9.0, 30)            # sparse: farther away
+    v = np.r_[v_walk, v_road][None, :]
+    h = np.r_[0.2 + 0.0 * v_walk, 0.025 * v_road][None, :] + rng.normal(0, 0.005, v.shape)
+    fit = R.classify_road(v, h, np.array([2.3]), np.ones(v.shape, bool), origin_v=np.array([-0.45]))
+    c0, c1 = fit.coef[0, :2]
+    assert c0 == pytest.approx(0.0, abs=0.02)
+    assert c1 == pytest.approx(0.025, abs=0.005)
+    assert fit.road[0, 60:].mean() > 0.9 and not fit.road[0, :60].any()
+    # the road under the vehicle is road: the extent on the walkway's side
+    # holds the blind sector's far edge (overhead points over the vehicle's
+    # lane count), not the innermost road point on the other side
+    assert fit.right[0] == pytest.approx(-0.45 - 2.3)
