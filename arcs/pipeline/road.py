@@ -18,8 +18,10 @@ Road points are classified per profile scan (no cross-scan state, so
 chunking cannot change them) by a robust quadratic profile fit (crossfall,
 crown) over the downward beams.  The road height under any place is then a
 local robust plane fit over the road points of neighbouring scans and
-beams (:func:`arcs.pipeline.clearance.local_fit`), with the wheel contact
-points from the trajectory filling the scanner's blind sector.
+beams (:func:`local_fit`).  Under the scanner's blind sector it is the
+highest of the carriageway shapes (plane, crown, rounded crown) that fit
+the road seen on either side and the wheel contacts from the trajectory
+(:class:`BlindShapes`), with an error covering their spread.
 """
 
 from __future__ import annotations
@@ -842,7 +844,7 @@ class BlindShapes:
     """
 
     def __init__(self, e_r, e_l, c_r, c_l, tw, obs, se, p: float = 0.99, n_crest: int = 41):
-        from scipy.stats import chi2 as _chi2
+        from scipy.special import chdtri
 
         e_r = np.asarray(e_r, float)
         e_l = np.asarray(e_l, float)
@@ -894,7 +896,7 @@ class BlindShapes:
         k_par = dict(plane=2, camber=3, crown=4)
         chi = np.stack([fits[f][2] for f in FAMILIES], axis=1)
         dof = np.stack([n_obs - k_par[f] for f in FAMILIES], axis=1)
-        lim = np.where(dof > 0, _chi2.ppf(p, np.maximum(dof, 1)), np.inf)
+        lim = np.where(dof > 0, chdtri(np.maximum(dof, 1), 1.0 - p), np.inf)
         plane_ok = (n_obs >= 2) & (chi[:, 0] <= lim[:, 0])
         # with the road seen on one side only, a crowned shape is
         # considered where the plane does not fit what is known (the road
