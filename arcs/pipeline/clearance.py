@@ -1228,17 +1228,19 @@ class Analyser:
         half = 0.5 * B["side_span_m"]
         unseen = self.unseen_sides or ()
         side_pts = self._side_pts
-        c_r, c_l = e_r - half, e_l + half
-        for c, cols, name in ((c_r, (_road.OBS_HR, _road.OBS_GR), "right"),
-                              (c_l, (_road.OBS_HL, _road.OBS_GL), "left")):
+        near = B["edge_half_m"]
+        # the side's height next to the blind edge, its slope over the wider span
+        c_r, c_l = e_r - near, e_l + near
+        for c, cs, cols, name in ((c_r, e_r - half, (_road.OBS_HR, _road.OBS_GR), "right"),
+                                  (c_l, e_l + half, (_road.OBS_HL, _road.OBS_GL), "left")):
             if name in unseen or not len(side_pts[0]):
                 continue
             h, hse, _nn, _rms = _road.local_fit(
-                sh, c, *side_pts, o["road_rad_s"], half, self.sigma_road_pt,
-                tree=self._blind_tree("side", side_pts, half), k_up=4, k_down=4, iters=8, widen=4.0, ridge=1e-3,
-                min_n=B["side_min_pts"])
+                sh, c, *side_pts, o["road_rad_s"], near, self.sigma_road_pt,
+                tree=self._blind_tree("side", side_pts, near), k_up=4, k_down=4, iters=8, widen=4.0,
+                ridge=1e-3, min_n=B["side_min_pts"])
             _a, _ase, _nn, _rms, g, gse = _road.local_fit(
-                sh, c, *side_pts, B["slope_rad_s_m"], half, self.sigma_road_pt,
+                sh, cs, *side_pts, B["slope_rad_s_m"], half, self.sigma_road_pt,
                 tree=self._blind_tree("side_slope", side_pts, half, B["slope_rad_s_m"]), k_up=4,
                 k_down=4, iters=8, widen=4.0, ridge=1e-3, min_n=B["side_min_pts"], full=True)
             obs[:, cols[0]], se[:, cols[0]] = h, np.hypot(hse, B["se_h_floor_m"])

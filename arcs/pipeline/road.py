@@ -773,14 +773,15 @@ def local_fit(q_s, q_v, p_s, p_v, p_z, rad_s: float, rad_v: float, sigma: float,
 OBS_HR, OBS_GR, OBS_HL, OBS_GL, OBS_MW, OBS_SW = range(6)
 FAMILIES = ("plane", "crown", "camber")
 # what the blind-sector fit assumes (m, m/m): the scanned road's width on
-# either side whose line is fitted (its height from the road's own
-# neighbourhood along, its slope from slope_rad_s_m each way: the crossfall
-# changes slowly along the road); floors of the side heights' and slopes'
+# either side whose slope is fitted (from slope_rad_s_m each way along: the
+# crossfall changes slowly along the road), and whose height is fitted next
+# to the blind edge (over 2 edge_half_m, the road's own neighbourhood
+# along); floors of the side heights' and slopes'
 # errors (the road beyond the edge is a line only so far); the body's
 # bounce on its springs and roll on them (the wheel contacts come from the
 # body's pose: their mean height is off by the bounce, a road's ruts sit
 # within it; their slope by the roll)
-BLIND = dict(side_span_m=1.5, side_min_pts=8, slope_rad_s_m=2.4, se_h_floor_m=0.0015, se_g_floor=0.002,
+BLIND = dict(side_span_m=1.5, edge_half_m=0.3, side_min_pts=8, slope_rad_s_m=2.4, se_h_floor_m=0.0015, se_g_floor=0.002,
              bounce_m=0.015, roll=0.003)
 
 
@@ -817,7 +818,10 @@ class BlindShapes:
       blind sector, centred or off-centre (the crest's place searched on a
       grid, the planes fitted at each);
     - ``camber``: a rounded (parabolic) crown between the blind edges,
-      continued by its tangents beyond them.
+      continued by its tangents beyond them;
+    - with ``crown``, its crest rounded by a parabola over ``round_m``
+      either way (the wheels, ~0.8 m from the vehicle's centre, cannot
+      tell it from the sharp one: it enters the spread).
 
     The two crowned families need the scanned road on both sides, or on
     one side where the plane does not fit it and the wheels.  The
@@ -841,9 +845,13 @@ class BlindShapes:
         where missing)
     p : float, chi-square probability of an admissible family
     n_crest : int, crest places searched across the blind sector
+    g_firm : float, a side's slope error up to which it counts as seen for
+        the crowned families (the seen road beside the blind sector wide
+        enough to show its slope)
     """
 
-    def __init__(self, e_r, e_l, c_r, c_l, tw, obs, se, p: float = 0.99, n_crest: int = 41):
+    def __init__(self, e_r, e_l, c_r, c_l, tw, obs, se, p: float = 0.99, n_crest: int = 41,
+                 g_firm: float = 0.005, round_m: float = 1.0):
         from scipy.special import chdtri
 
         e_r = np.asarray(e_r, float)
@@ -853,13 +861,18 @@ class BlindShapes:
         obs = np.asarray(obs, float)
         se = np.asarray(se, float)
         R = e_r.size
+        self.round_m = float(round_m)
         self.e_r, self.e_l = e_r, e_l
         self.obs, self.se = obs, se
         ok = np.isfinite(obs) & np.isfinite(se) & (se > 0)
         w = np.where(ok, 1.0 / np.where(ok, se, 1.0) ** 2, 0.0)
         y = np.where(ok, obs, 0.0)
         n_obs = ok.sum(axis=1)
-        both = ok[:, OBS_HR] & ok[:, OBS_GR] & ok[:, OBS_HL] & ok[:, OBS_GL]
+        # a side whose seen road is too narrow to give its slope (the road's
+        # border close beyond the blind sector) tells no crest
+        firm = np.where(ok, se, np.inf)
+        both = (firm[:, OBS_HR] < np.inf) & (firm[:, OBS_HL] < np.inf) & \
+            (firm[:, OBS_GR] <= g_firm) & (firm[:, OBS_GL] <= g_firm)
         self.both_sides = both
         wv = np.array([-tw, tw])
 
@@ -942,6 +955,16 @@ class BlindShapes:
             m = self.admissible[ri, k] & np.isfinite(h)
             hs.append(np.where(m, h, np.nan))
             ses.append(np.where(m, s, np.nan))
+            if name == "crown":
+                # the crest rounded over round_m either way: the road seen
+                # beside the blind sector and the wheels tell it from a
+                # sharp one no better than the body's bounce
+                p_, _cov, _chi, vc = self.fits[name]
+                r = self.round_m
+                kink = p_[ri, 2] - p_[ri, 1]             # slope right of the crest - left of it
+                d = np.abs(v - vc[ri])
+                hs.append(hs[-1] - kink * np.maximum(r - d, 0.0) ** 2 / (4 * r))
+                ses.append(ses[-1])
         H = np.stack(hs, axis=1)
         S = np.stack(ses, axis=1)
         with np.errstate(invalid="ignore"):
