@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 from arcs.report.html import ReportOptions
@@ -20,7 +21,22 @@ __all__ = ["ReportOptions", "write_report"]
 log = logging.getLogger(__name__)
 
 
-def write_report(out_dir, options: ReportOptions | None = None, **kwargs) -> dict[str, Path]:
+def _clock():
+    return time.perf_counter(), time.process_time()
+
+
+def _lap(timings, name, t0):
+    """Add the wall and CPU seconds since ``t0`` to ``timings[name]`` and
+    ``timings["cpu_" + name]`` (the pipeline's stage-timing keys)."""
+    if timings is not None:
+        wall, cpu = _clock()
+        timings[name] = timings.get(name, 0.0) + wall - t0[0]
+        timings["cpu_" + name] = timings.get("cpu_" + name, 0.0) + cpu - t0[1]
+    return _clock()
+
+
+def write_report(out_dir, options: ReportOptions | None = None, *, timings: dict | None = None,
+                 **kwargs) -> dict[str, Path]:
     """Render ``report.html`` (and ``report.pdf``) into a processed folder.
 
     Parameters
@@ -30,6 +46,11 @@ def write_report(out_dir, options: ReportOptions | None = None, **kwargs) -> dic
         quality.json and details/).
     options : ReportOptions, optional
         Rule set, units, PDF on/off...; keyword arguments override fields.
+    timings : dict, optional
+        Gets the wall and CPU seconds of the stages added (``report``: load,
+        figures, 3D renders and report.html; ``pdf``: report.pdf; ``las``:
+        model.las), with ``cpu_<stage>`` twins, as ``arcs process`` keeps
+        its own.
 
     Returns
     -------
@@ -54,6 +75,7 @@ def write_report(out_dir, options: ReportOptions | None = None, **kwargs) -> dic
         options = ReportOptions(**{k: v for k, v in options.items() if k in known})
     opts = replace(options or ReportOptions(), **kwargs)
     opts.rule(), opts.unit()  # validate options before any work
+    t = _clock()
     out = Path(out_dir)
     survey = load_output(out, opts.session_dir)
     for w in survey.warnings:
@@ -64,8 +86,10 @@ def write_report(out_dir, options: ReportOptions | None = None, **kwargs) -> dic
 
         ply, las = out / "model.ply", out / "model.las"
         if ply.is_file() and (not las.is_file() or las.stat().st_mtime < ply.stat().st_mtime):
+            t = _lap(timings, "report", t)
             ply_to_las(ply, las)
             written["las"] = las
+            t = _lap(timings, "las", t)
     html = render_html(survey, opts, medium="screen")
     p = out / "report.html"
     p.write_text(html, encoding="utf-8")
@@ -73,5 +97,10 @@ def write_report(out_dir, options: ReportOptions | None = None, **kwargs) -> dic
     if opts.pdf:
         from arcs.report.pdf import write_pdf
 
-        written["pdf"] = write_pdf(render_html(survey, opts, medium="print"), out / "report.pdf")
+        # the same figures as report.html (survey.cache), without the viewer
+        printed = render_html(survey, opts, medium="print")
+        t = _lap(timings, "report", t)
+        written["pdf"] = write_pdf(printed, out / "report.pdf")
+        t = _lap(timings, "pdf", t)
+    _lap(timings, "report", t)
     return written

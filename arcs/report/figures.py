@@ -119,19 +119,71 @@ class _Axes:
                 f'height="{self.ph:.1f}"/></clipPath>')
 
 
-def _dots_path(px, py, size: float, colour: str, clip: str = "") -> str:
-    """One <path> of small squares centred on (px, py), built vectorised."""
+# A layer of more markers than this is drawn on a grid of cells one marker
+# wide (see _dots_path): the PDF's layout engine parses every path command
+# in Python, so a figure's cost follows its marker count.
+DOTS_EXACT_MAX = 1500
+
+
+def _dots_path(px, py, size: float, colour: str, clip: str = "", *,
+               exact_max: int = DOTS_EXACT_MAX, stats: list | None = None) -> str:
+    """One <path> of small squares (side ``size`` px) centred on (px, py),
+    built vectorised.
+
+    Each square is a stroked segment ``M x y h size`` (stroke width
+    ``size``, butt caps: the same square as a filled one, with 3 numbers
+    instead of 5).  A layer of more than ``exact_max`` points is drawn as
+    the cells of a grid ``size`` px wide (aligned on the SVG origin) that
+    hold at least one of its points, runs of adjacent cells as one segment
+    along whichever axis gives fewer: no point is left out, and each is
+    drawn at most one marker width (``size`` px) from its exact place
+    (its own square and its cell's overlap).  ``stats``: gets ``(points,
+    segments)`` appended.
+    """
     px, py = np.asarray(px, float), np.asarray(py, float)
     ok = np.isfinite(px) & np.isfinite(py)
     if not ok.any():
         return ""
+    px, py = px[ok], py[ok]
     h = size / 2
-    xs = np.char.mod("%.1f", px[ok] - h)
-    ys = np.char.mod("%.1f", py[ok] - h)
-    seg = np.char.add(np.char.add(np.char.add("M", xs), " "), ys)
-    d = f"h{size:g}v{size:g}h-{size:g}z".join(seg.tolist()) + f"h{size:g}v{size:g}h-{size:g}z"
+    if px.size <= exact_max:
+        xs = np.char.mod("%.1f", px - h)
+        ys = np.char.mod("%.1f", py)
+        seg = np.char.add(np.char.add(np.char.add("M", xs), " "), ys)
+        d = f"h{size:g}".join(seg.tolist()) + f"h{size:g}"
+        n_seg = px.size
+    else:
+        d, n_seg = _cell_runs(px, py, size)
+    if stats is not None:
+        stats.append((int(px.size), int(n_seg)))
     cp = f' clip-path="url(#{clip})"' if clip else ""
-    return f'<path d="{d}" fill="{colour}" stroke="none"{cp}/>'
+    return f'<path d="{d}" fill="none" stroke="{colour}" stroke-width="{size:g}"{cp}/>'
+
+
+def _cell_runs(px, py, size: float) -> tuple[str, int]:
+    """Path data of the occupied cells (``size`` px grid) of points (px, py)
+    as runs of adjacent cells (stroked segments ``size`` wide), along x or
+    along y, whichever needs fewer; and the number of runs."""
+    ij = np.unique(np.column_stack([np.floor(px / size), np.floor(py / size)]).astype(np.int64), axis=0)
+    best = None
+    for axis in (0, 1):                       # runs along x (rows), or along y (columns)
+        a, b = ij[:, axis], ij[:, 1 - axis]
+        o = np.lexsort((a, b))
+        a, b = a[o], b[o]
+        start = np.ones(a.size, bool)
+        start[1:] = (b[1:] != b[:-1]) | (a[1:] != a[:-1] + 1)
+        first = np.flatnonzero(start)
+        length = np.diff(np.append(first, a.size))
+        if best is None or first.size < best[0].size:
+            best = (a[first], b[first], length, axis)
+    a0, b0, length, axis = best
+    along = np.char.mod("%.1f", a0 * size)
+    across = np.char.mod("%.1f", (b0 + 0.5) * size)
+    xs, ys = (along, across) if axis == 0 else (across, along)
+    step = np.char.mod("%g", np.round(length * size, 3))
+    seg = np.char.add(np.char.add(np.char.add(np.char.add("M", xs), " "), ys), "hv"[axis])
+    d = "".join(np.char.add(seg, step).tolist())
+    return d, int(a0.size)
 
 
 def _polyline(px, py, colour, width=1.2, dash="", clip="") -> str:
@@ -147,10 +199,20 @@ def _polyline(px, py, colour, width=1.2, dash="", clip="") -> str:
             f' stroke-linejoin="round"{da}{cp}/>')
 
 
-def _svg(width, height, body: list[str], title: str) -> str:
+def _decimation_note(stats, exact_max: int) -> str:
+    """The <desc> of a figure whose heavy point layers went on the grid."""
+    heavy = [(n, s) for n, s in stats if n > exact_max]
+    if not heavy:
+        return ""
+    return (f"{sum(n for n, _ in heavy)} points in layers of more than {exact_max} drawn as "
+            f"{sum(s for _, s in heavy)} runs of grid cells one marker wide: every point drawn, "
+            "each within one marker width of its place")
+
+
+def _svg(width, height, body: list[str], title: str, desc: str = "") -> str:
     return (f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width} {height}" '
             f'width="{width}" height="{height}" class="fig" role="img">'
-            f'<title>{escape(title)}</title>'
+            f'<title>{escape(title)}</title>' + (f'<desc>{escape(desc)}</desc>' if desc else "") +
             '<style>.tick{font-family:sans-serif;font-size:10px;fill:#333}.lab{font-family:sans-serif;font-size:11px;fill:#111}'
             '.ann{font-family:sans-serif;font-size:11px;font-weight:bold}.leg{font-family:sans-serif;font-size:10px;fill:#222}</style>'
             + "".join(body) + "</svg>")
@@ -174,7 +236,7 @@ def _legend(ax, items) -> list[str]:
 
 
 def cross_section_svg(ld, lane_clearance_m: float, units: Units, *, sid, title: str = "",
-                      width: int = 760, max_points: int = 6000) -> str:
+                      width: int = 760, max_points: int = DOTS_EXACT_MAX) -> str:
     """The cross-section at one lane's minimum (paper Figure 10b).
 
     Parameters
@@ -186,6 +248,9 @@ def cross_section_svg(ld, lane_clearance_m: float, units: Units, *, sid, title: 
         The reported clearance (results.json), printed on the figure.
     units : Units
     sid : structure id (for unique SVG ids).
+    max_points : a class with more points is drawn on a grid one marker
+        wide (:func:`_dots_path`: every point drawn, within one marker of
+        its place); the minimum and the lane boundaries are drawn exactly.
 
     Returns
     -------
@@ -203,9 +268,6 @@ def cross_section_svg(ld, lane_clearance_m: float, units: Units, *, sid, title: 
         z0 = float(np.nanmin(ld.xs_z_m[road])) if road.any() else float(np.nanmin(ld.xs_z_m))
     h = ld.xs_z_m - z0
     cls = ld.xs_cls if ld.xs_cls is not None else np.zeros(off.size, np.uint8)
-    if off.size > max_points:
-        sel = np.random.default_rng(0).choice(off.size, max_points, replace=False)
-        off, h, cls = off[sel], h[sel], cls[sel]
     ok = np.isfinite(off) & np.isfinite(h)
     x0, x1 = np.nanpercentile(off[ok], [0.5, 99.5])
     if ld.boundaries_m is not None and np.isfinite(ld.boundaries_m).any():
@@ -223,12 +285,14 @@ def cross_section_svg(ld, lane_clearance_m: float, units: Units, *, sid, title: 
     body = [f"<defs>{ax.clip(cid)}</defs>"]
     body += ax.frame(f"offset from left border ({units.axis_unit})",
                      f"height above road ({units.axis_unit})")
+    stats = []
     for c in (0, 1, 2, 3):  # noise (4) is drawn faint after the rest
         m = (cls == c) & ok
         body.append(_dots_path(ax.X(k * off[m]), ax.Y(k * h[m]), 2.2 if c != 1 else 1.8,
-                               CLASS_COLOURS[c], cid))
+                               CLASS_COLOURS[c], cid, exact_max=max_points, stats=stats))
     m = (cls == 4) & ok
-    body.append(_dots_path(ax.X(k * off[m]), ax.Y(k * h[m]), 1.6, "#f4a0a0", cid))
+    body.append(_dots_path(ax.X(k * off[m]), ax.Y(k * h[m]), 1.6, "#f4a0a0", cid,
+                           exact_max=max_points, stats=stats))
     if ld.road_offset_m is not None and ld.road_z_m is not None:
         body.append(_polyline(ax.X(k * ld.road_offset_m), ax.Y(k * (ld.road_z_m - z0)),
                               "#333", 1.4, clip=cid))
@@ -267,7 +331,8 @@ def cross_section_svg(ld, lane_clearance_m: float, units: Units, *, sid, title: 
                                             (CLASS_COLOURS[2], "overhead", "dot"),
                                             (CLASS_COLOURS[3], "lane marking", "dot"),
                                             (MIN_COLOUR, "minimum clearance", "line")])
-    return _svg(ax.W, ax.H, body, title or f"Cross-section at the minimum of lane {ld.lane}")
+    return _svg(ax.W, ax.H, body, title or f"Cross-section at the minimum of lane {ld.lane}",
+                _decimation_note(stats, max_points))
 
 
 def profile_svg(det, lane_results: list[dict], units: Units, *, sid, posted_m=None,
@@ -368,23 +433,23 @@ def _plan_coords(det):
 
 
 def plan_svg(det, lane_results: list[dict], units: Units, *, sid, width: int = 760, height: int = 250,
-             max_points: int = 8000, title: str = "") -> str:
+             max_points: int = DOTS_EXACT_MAX, title: str = "") -> str:
     """Plan view of the structure: overhead points coloured by height above the road.
 
     In the road frame (``det.frame == "road"``) chainage runs left to right
     and the offset from the left border downwards; lane lines are drawn from
     ``det.lines_*``.  The across axis is exaggerated when the structure is
     long and narrow (the factor is printed).  Each lane's lowest point is
-    marked with its lane number.
+    marked with its lane number.  Every plan point is drawn; a colour with
+    more than ``max_points`` points on a grid one marker wide
+    (:func:`_dots_path`).
     """
     if det.plan_xyz is None or len(det.plan_xyz) == 0:
         return ""
     a_all, b_all, xname, flip, (c, u) = _plan_coords(det)
     h_all = det.plan_xyz[:, 2] if det.frame == "road" else None
     idx = np.arange(len(a_all))
-    if len(idx) > max_points:
-        idx = np.sort(np.random.default_rng(1).choice(len(idx), max_points, replace=False))
-    a, b = a_all[idx], b_all[idx]
+    a, b = a_all, b_all
     k = units.axis_scale
     a0, a1 = float(np.nanmin(a_all)), float(np.nanmax(a_all))
     b0, b1 = float(np.nanmin(b_all)), float(np.nanmax(b_all))
@@ -411,21 +476,23 @@ def plan_svg(det, lane_results: list[dict], units: Units, *, sid, width: int = 7
     if exag > 1:
         ylab += f", ×{exag:g}"
     body += ax.frame(f"{xname} ({units.axis_unit})", ylab, yscale=1.0 / exag, yflip=flip)
-    legend = []
+    legend, stats = [], []
     if h_all is not None and np.isfinite(h_all).any():
         lo_h = float(np.nanmin(h_all))
         edges = lo_h + np.array([0.05, 0.15, 0.3, 0.6, 1.0])
         bins = np.digitize(det.plan_xyz[idx, 2], edges)
         for j in range(len(_RAMP)):
             m = bins == j
-            body.append(_dots_path(ax.X(k * a[m]), ax.Y(k * b[m] * exag), 2.0, _RAMP[j], cid))
+            body.append(_dots_path(ax.X(k * a[m]), ax.Y(k * b[m] * exag), 2.0, _RAMP[j], cid,
+                                   exact_max=max_points, stats=stats))
         legend += [(_RAMP[0], f"< {units.height(lo_h + 0.05)}", "dot"),
                    (_RAMP[2], f"< {units.height(lo_h + 0.3)}", "dot"),
                    (_RAMP[5], f"≥ {units.height(lo_h + 1.0)}", "dot")]
     else:
         for cc in (1, 0, 3, 2):
             m = det.plan_cls[idx] == cc
-            body.append(_dots_path(ax.X(k * a[m]), ax.Y(k * b[m] * exag), 1.6, CLASS_COLOURS[cc], cid))
+            body.append(_dots_path(ax.X(k * a[m]), ax.Y(k * b[m] * exag), 1.6, CLASS_COLOURS[cc], cid,
+                                   exact_max=max_points, stats=stats))
         legend += [(CLASS_COLOURS[1], "road", "dot"), (CLASS_COLOURS[2], "overhead", "dot")]
     if lines_c is not None and lines_c.size:
         for j in range(lines_o.shape[1]):
@@ -445,7 +512,7 @@ def plan_svg(det, lane_results: list[dict], units: Units, *, sid, width: int = 7
             body.append(f'<text x="{px + 8:.1f}" y="{py - 6:.1f}" class="ann" fill="#000">L{lane}</text>')
         legend.append(("#000", "lane minimum", "line"))
     body += _legend(ax, legend)
-    return _svg(ax.W, ax.H, body, title or "Plan view")
+    return _svg(ax.W, ax.H, body, title or "Plan view", _decimation_note(stats, max_points))
 
 
 def _points3d(det, max_points: int):
@@ -562,6 +629,12 @@ def render_3d_png(det, *, size=(1400, 800)) -> bytes | None:
     rgb = np.array([[int(h[i:i + 2], 16) for i in (1, 3, 5)] for h in CLASS_COLOURS + _RAMP], np.uint8)
     try:
         pl = pv.Plotter(off_screen=True, window_size=list(size))
+        # one sample per pixel: at 1400 px over the text width (about 200
+        # dpi printed) multisampling changes little, and VTK's software
+        # renderer spent 2/3 of the render on it (0.11 -> 0.04 s CPU each)
+        ren_win = getattr(pl, "ren_win", None)
+        if ren_win is not None:
+            ren_win.SetMultiSamples(1)
         pl.set_background("white")
         cloud = pv.PolyData(xyz - c)
         cloud["rgb"] = rgb[np.clip(col, 0, len(rgb) - 1)]

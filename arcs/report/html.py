@@ -378,6 +378,18 @@ def _thin_parts_note(lanes, spacing, units) -> str | None:
     return " ".join(out)
 
 
+def _cached(survey, key, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` once per report: the HTML and the PDF draw
+    the same figures (``survey.cache``, keyed on what the figure shows)."""
+    cache = getattr(survey, "cache", None)
+    if cache is None:
+        return fn(*args, **kwargs)
+    key = ("fig", *key)
+    if key not in cache:
+        cache[key] = fn(*args, **kwargs)
+    return cache[key]
+
+
 def _png_uri(data: bytes | None) -> str | None:
     return None if not data else "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
@@ -492,20 +504,22 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                 ld = det.lanes.get(int(ln["lane"]))
                 if ld is None:
                     continue
-                svg = figures.cross_section_svg(
-                    ld, _fnum(ln["clearance_m"]) or math.nan, units, sid=sid,
-                    title=f"{name}: cross-section at the minimum of lane {ln['lane']}")
+                svg = _cached(survey, ("xs", sid, int(ln["lane"]), units.name, name), figures.cross_section_svg,
+                              ld, _fnum(ln["clearance_m"]) or math.nan, units, sid=sid,
+                              title=f"{name}: cross-section at the minimum of lane {ln['lane']}")
                 if svg:
                     sec["xs"].append({"lane": int(ln["lane"]), "svg": Markup(svg),
                                       "at": units.dist(_fnum(ln.get("chainage_m"))),
                                       "section_at": units.dist(ld.xs_chainage_m)})
                 else:
                     sec["xs_missing"].append(int(ln["lane"]))
-            sec["profile"] = Markup(figures.profile_svg(
-                det, lanes, units, sid=sid, posted_m=posted_m,
-                signed_m=signed if math.isfinite(signed) else None,
+            signed_line = signed if math.isfinite(signed) else None
+            sec["profile"] = Markup(_cached(
+                survey, ("profile", sid, units.name, name, posted_m, signed_line), figures.profile_svg,
+                det, lanes, units, sid=sid, posted_m=posted_m, signed_m=signed_line,
                 title=f"{name}: clearance along the structure"))
-            sec["plan"] = Markup(figures.plan_svg(det, lanes, units, sid=sid, title=f"{name}: plan view"))
+            sec["plan"] = Markup(_cached(survey, ("plan", sid, units.name, name), figures.plan_svg,
+                                         det, lanes, units, sid=sid, title=f"{name}: plan view"))
             sec["frame"] = det.frame
             if medium == "screen":
                 # the whole report stays a few MB: ~400k viewer points in all
