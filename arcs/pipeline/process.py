@@ -676,7 +676,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     progress.advance(task)
                 continue
             t = _now()
-            for sid, c in clouds.items():
+            for c in clouds.values():
                 noise = c.extra.get("noise")
                 if noise is not None:
                     c.cls[noise] = CLS_NOISE     # whatever a stage did to invalid beams
@@ -685,13 +685,16 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                     if ok.any():
                         n_points += int(ok.sum())
                         pq_writer.write_table(_points_table(c, ok, pq_schema))
+            timer.add("write", t)
+            t = _now()
+            for sid, c in clouds.items():
                 if ply is not None:
                     pos = np.searchsorted(g["index"][sid].scan, c.scan)
                     xyz, rem, cls = _model_points(c, keep_sparse[sid][pos], keep_dense[sid][pos])
                     if cls.size:
                         ply.write(xyz, rem, cls)
                         n_model += int(cls.size)
-            timer.add("write", t)
+            timer.add("model", t)
             if task is not None:
                 progress.advance(task)
     finally:
@@ -734,12 +737,17 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     if opts.report:
         rep = _optional("arcs.report")
         if rep is not None and hasattr(rep, "write_report"):
-            t = _now()
-            rep.write_report(out, hook_opts)
-            timer.add("report", t)
+            rt = {}
+            rep.write_report(out, hook_opts, timings=rt)
+            for k, v in rt.items():         # report, pdf, las (model.las)
+                timer.t[k] = timer.t.get(k, 0.0) + v
         else:
             log.warning("arcs.report.write_report is not available: no report written")
     timer.add("total", t_start)
+    if opts.report:
+        # quality.json with the report's stages too (it was written before them)
+        quality["timings"] = {k: round(v, 4) for k, v in timer.t.items()}
+        (out / "quality.json").write_text(json.dumps(jsonable(quality), indent=1))
     log.info("processed %s: %.1f m, %d structures in %.1f s", session.id, distance, len(structures),
              timer.t["total"])
     return ProcessResult(out, results, quality, timer.t, n_points, n_model)
