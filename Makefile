@@ -20,7 +20,7 @@ WARM    := $(VENV)/.kernels-compiled
 help:
 	@echo "make demo   simulate-free demo on the sample session: process, report, print clearances"
 	@echo "make test   run the test suite"
-	@echo "make bench  benchmarks (decode, mixed pixels, pipeline) with baselines side by side"
+	@echo "make bench  benchmarks (decode, mixed pixels, the default arcs process with report/PDF/models, arcs report per structure) with baselines side by side"
 	@echo "make lint   ruff"
 
 sysdeps:

@@ -7,17 +7,26 @@ of its distance under structures; ``--duration`` shortens it).  Sessions are
 cached under ``build/bench/`` (keyed by the scene's hash, the duration and
 the seed), so re-runs skip the generation.
 
-Each session is processed by ``arcs process SESSION --out DIR --no-pdf
---no-report --force --quiet`` (no ``--points``) in a child process pinned to
-one core (``taskset -c 0``), after one warm-up run that fills numba's
-cache, with the session's files read once before (page cache warm: the
-state of a machine that has just copied the survey off the vehicle).  The
-baseline (``ARCS_BENCH_BASELINE``, default the end of session 1) runs the
-600 s drive from its own checkout in the same run.  Measured: wall time, real-time factor (drive duration / wall time),
-peak RSS of that child (``os.wait4``), and the orchestrator's time per
-stage (``ProcessResult.timings``: the child wraps ``process_session`` and
-dumps them, as the CLI prints only the total; the stage clock is switched
-to the process CPU time, so that the stage times hold on a shared machine).
+Each session is processed by the command users run, ``arcs process
+SESSION --out DIR --force --quiet`` (report.html, report.pdf, model.ply
+and model.las; no ``--points``), in a child process pinned to one core
+(``taskset -c 0``), after one warm-up run that fills numba's cache, with
+the session's files read once before (page cache warm: the state of a
+machine that has just copied the survey off the vehicle).  The 10-minute
+drive also runs with ``--no-pdf --no-report`` (processing alone, the
+figure of issue 7), beside it.  The baseline (``ARCS_BENCH_BASELINE``,
+default the end of session 1) runs the 600 s drive both ways from its own
+checkout in the same run.  Measured: wall time, real-time factor (drive
+duration / wall time), peak RSS of that child (``os.wait4``), and the
+orchestrator's time per stage (``ProcessResult.timings``: the child wraps
+``process_session`` and dumps them, as the CLI prints only the total; the
+stage clock is switched to the process CPU time, so that the stage times
+hold on a shared machine).  The stages include the report's: ``report``
+(figures, 3D renders, report.html), ``pdf`` (report.pdf), ``model``
+(model.ply) and ``las`` (model.las); a baseline that predates them counts
+them in ``report`` / ``write``.  ``ARCS_BENCH_DURATIONS`` (seconds,
+comma-separated, e.g. ``600``) runs only those drives, ``ARCS_BENCH_REPEATS``
+(default 3) sets the runs of the 10-minute drive.
 
 Peak RSS for a 1-hour session is *measured* on the 3600 s drive from
 ``data/scenes/long-1h.toml`` (generated once, about 40 minutes of one core,
@@ -57,6 +66,8 @@ SEED = 1
 WARMUP_S = 20.0
 BASELINE_REV = "ce2638d"      # end of session 1 (before the issue-7 streaming and speed work)
 TARGET_RTF = 50.0
+# the report's and the models' stages (model.ply is written with --no-report too)
+REPORT_STAGES = {"report": "report", "pdf": "report", "las": "models", "model": "models"}
 TARGET_RSS_GB = 2.0
 # a child past this RSS is stopped (the machine is shared); ARCS_BENCH_RSS_LIMIT_GB overrides
 RSS_LIMIT_GB = float(os.environ.get("ARCS_BENCH_RSS_LIMIT_GB", "8"))
@@ -81,8 +92,8 @@ def _wrapped(session_dir, out_dir, options=None):
     return res
 P.process_session = _wrapped
 from arcs.cli import main
-sys.exit(main(["process", sys.argv[1], "--out", sys.argv[2], "--no-pdf", "--no-report",
-               "--force", "--quiet"]))
+extra = ["--no-pdf", "--no-report"] if sys.argv[5] == "noreport" else []
+sys.exit(main(["process", sys.argv[1], "--out", sys.argv[2], *extra, "--force", "--quiet"]))
 """
 
 
@@ -180,16 +191,18 @@ def _warm_cache(sess: Path) -> None:
                     pass
 
 
-def process(sess: Path, code: Path | None = None, tag: str = "") -> dict:
+def process(sess: Path, code: Path | None = None, tag: str = "", report: bool = True) -> dict:
     """Run ``arcs process`` on one core (session files in the page cache);
     wall time, peak RSS, stage timings.  ``code``: another checkout of arcs
-    to run instead (the baseline)."""
+    to run instead (the baseline); ``report``: the default command (report,
+    PDF, models), else ``--no-pdf --no-report``."""
     _warm_cache(sess)
-    out = CACHE / "out" / (sess.name + tag)
+    out = CACHE / "out" / (sess.name + tag + ("" if report else "-noreport"))
     out.mkdir(parents=True, exist_ok=True)
     tfile = out / "bench_timings.json"
     tfile.unlink(missing_ok=True)
-    cmd = [sys.executable, "-c", _CHILD, str(sess), str(out), str(tfile), "cpu"]
+    cmd = [sys.executable, "-c", _CHILD, str(sess), str(out), str(tfile), "cpu",
+           "default" if report else "noreport"]
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0", *cmd]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -252,9 +265,8 @@ def _report(sess: Path, f: dict, r: dict) -> None:
           f"(per CPU second {f['duration_s'] / r['cpu_s']:.1f}x; target >= {TARGET_RTF:.0f}x), "
           f"peak RSS {r['rss_mb']:.0f} MB, "
           f"{f['bytes'] / 1e6 / r['wall_s']:.0f} MB/s of streams, {r['structures']} structures")
-    t = r["timings"]
+    t = _cpu_stages(r["timings"])
     total = t.get("total") or r["wall_s"]
-    # (the stage clock reads CPU time in the child, so cpu_* twins add nothing)
     stages = sorted(((k, v) for k, v in t.items() if k != "total" and not k.startswith("cpu_")),
                     key=lambda kv: -kv[1])
     if stages:
@@ -268,12 +280,56 @@ def _report(sess: Path, f: dict, r: dict) -> None:
         print("    (no per-stage timings available)")
 
 
+def _cpu_stages(t: dict) -> dict:
+    """Stage -> CPU seconds: the ``cpu_<stage>`` twin where there is one
+    (the report's stages keep their own clock, wall and CPU), else the
+    stage's value (the child's stage clock reads CPU time)."""
+    return {k: float(t.get("cpu_" + k, v)) for k, v in t.items() if not k.startswith("cpu_")}
+
+
+def _best(runs: list[dict]) -> dict | None:
+    ok = [r for r in runs if "killed_at_s" not in r]
+    if not ok:
+        return None
+    r = min(ok, key=lambda x: x["wall_s"])
+    return dict(r, walls=sorted(x["wall_s"] for x in ok), cpus=sorted(x["cpu_s"] for x in ok))
+
+
+def _stage_table(d: float, cols: list[tuple[str, dict]]) -> None:
+    """CPU seconds per stage, one column per run (the report's stages
+    marked), sorted by the first column."""
+    cols = [(name, dict(r, timings=_cpu_stages(r.get("timings") or {}))) for name, r in cols]
+    keys = []
+    for _, r in cols:
+        keys += [k for k in r["timings"] if k != "total" and k not in keys]
+    first = cols[0][1]["timings"]
+    keys.sort(key=lambda k: -first.get(k, 0.0))
+    print("    stage (CPU s)      " + "".join(f"{name:>16s}" for name, _ in cols))
+    for k in keys:
+        mark = f" ({REPORT_STAGES[k]})" if k in REPORT_STAGES else ""
+        print(f"    {k + mark:<18s} " + "".join(
+            f"{(r.get('timings') or {}).get(k, float('nan')):16.2f}" for _, r in cols))
+    print(f"    {'(process total)':<18s} " + "".join(
+        f"{(r.get('timings') or {}).get('total', float('nan')):16.2f}" for _, r in cols))
+    print(f"    {'(child CPU)':<18s} " + "".join(f"{r['cpu_s']:16.2f}" for _, r in cols))
+    print(f"    {'x real time':<18s} " + "".join(f"{d / r['wall_s']:15.1f}x" for _, r in cols)
+          + "   (wall, start-up included)")
+
+
+def _durations(quick: bool) -> tuple[float, ...]:
+    env = os.environ.get("ARCS_BENCH_DURATIONS", "").strip()
+    if env:
+        return tuple(float(v) for v in env.split(",") if v.strip())
+    return (20.0, 60.0) if quick else (60.0, 600.0, 1200.0, 3600.0)
+
+
 def run(quick: bool = False) -> None:
     # 600 s: the issue's 10-minute drive (real-time factor), three times
-    # with the baseline's interleaved; 1200 s and 3600 s: peak RSS against
-    # drive time, measured at one hour
-    durations = (20.0, 60.0) if quick else (60.0, 600.0, 1200.0, 3600.0)
-    repeats = 1 if quick else 3
+    # the default command and three times without report, the baseline's
+    # after all of ours; 1200 s and 3600 s: peak RSS against drive time,
+    # measured at one hour
+    durations = _durations(quick)
+    repeats = 1 if quick else int(os.environ.get("ARCS_BENCH_REPEATS", "3"))
     print(f"scene {_scene().relative_to(ROOT)} (beyond 600 s {SCENE_1H.relative_to(ROOT)}), seed {SEED}; "
           f"cache {CACHE.relative_to(ROOT)}; durations {', '.join(f'{d:.0f} s' for d in durations)}",
           flush=True)
@@ -284,30 +340,41 @@ def run(quick: bool = False) -> None:
     print(f"  warm-up run on the {WARMUP_S:.0f} s drive (numba cache) ...", flush=True)
     process(warm)
     rows = []
-    base_runs = []
+    r10 = nr10 = None
     for sess in sessions:
         f = _facts(sess)
         for k, (hz, nb) in sorted(f["scanners"].items()):
             print(f"  {sess.name}: {k} {hz:g} Hz x {nb} beams")
-        runs = [process(sess) for _ in range(repeats if f["duration_s"] == d10 else 1)]
-        r = min(runs, key=lambda x: x["wall_s"])
-        if len(runs) > 1:
-            r = dict(r, walls=sorted(x["wall_s"] for x in runs))
+        n = repeats if f["duration_s"] == d10 else 1
+        runs = [process(sess) for _ in range(n)]
+        r = _best(runs) or runs[0]
         _report(sess, f, r)
-        if len(runs) > 1:
-            print(f"    (best of {len(runs)} runs; wall of each: "
+        if len(runs) > 1 and "walls" in r:
+            print(f"    (default command, best of {len(runs)} runs; wall of each: "
                   f"{', '.join(f'{w:.1f}' for w in r['walls'])} s, median {r['walls'][len(runs) // 2]:.1f} s)")
         rows.append((f, r))
+        if f["duration_s"] == d10:
+            r10 = r
+            nr10 = _best([process(sess, report=False) for _ in range(repeats)])
+            if nr10 is not None:
+                print(f"    --no-pdf --no-report (best of {repeats}): wall {nr10['wall_s']:.1f} s, "
+                      f"CPU {nr10['cpu_s']:.1f} s, real-time factor {f['duration_s'] / nr10['wall_s']:.1f}x; "
+                      f"the report, PDF and model.las add {r['cpu_s'] - nr10['cpu_s']:.1f} s CPU "
+                      f"for {r['structures']} structures")
+    b10 = bnr10 = None
     if base is not None:
         s10 = next(sess for sess in sessions if _facts(sess)["duration_s"] == d10)
-        print(f"  baseline {base.name}: warm-up, then {repeats} runs on the {d10:.0f} s drive ...", flush=True)
+        print(f"  baseline {base.name}: warm-up, then {repeats} + {repeats} runs on the {d10:.0f} s drive ...",
+              flush=True)
         process(warm, code=base, tag="-baseline")
-        base_runs = [process(s10, code=base, tag="-baseline") for _ in range(repeats)]
+        b10 = _best([process(s10, code=base, tag="-baseline") for _ in range(repeats)])
+        bnr10 = _best([process(s10, code=base, tag="-baseline", report=False) for _ in range(repeats)])
     if any("killed_at_s" in r for _f, r in rows):
         print(f"\n  a run passed the {RSS_LIMIT_GB:g} GB RSS guard: the 1-hour peak RSS is "
               f"above that")
         return
-    print("\n  peak RSS: " + ", ".join(f"{r['rss_mb']:.0f} MB at {f['duration_s']:.0f} s" for f, r in rows))
+    print("\n  peak RSS (default command): "
+          + ", ".join(f"{r['rss_mb']:.0f} MB at {f['duration_s']:.0f} s" for f, r in rows))
     if len(rows) >= 2:
         (f1, r1), (f2, r2) = rows[-2], rows[-1]
         slope = (r2["rss_mb"] - r1["rss_mb"]) / (f2["duration_s"] - f1["duration_s"])
@@ -317,35 +384,29 @@ def run(quick: bool = False) -> None:
         print(f"  1-hour session: {hour['rss_mb'] / 1024:.2f} GB peak RSS (measured; target < "
               f"{TARGET_RSS_GB:.0f} GB): {'meets' if hour['rss_mb'] / 1024 < TARGET_RSS_GB else 'MISSES'} the target")
     else:
-        print("  (--quick: no 1-hour drive)")
-    f10, r10 = next(((f, r) for f, r in rows if f["duration_s"] == d10), rows[-1])
-    ok_base = [b for b in base_runs if "killed_at_s" not in b]
-    if base is not None and base_runs:
-        if not ok_base:
-            print(f"  baseline passed the {RSS_LIMIT_GB:g} GB RSS guard after {base_runs[0]['killed_at_s']:.0f} s")
-        else:
-            rb = min(ok_base, key=lambda x: x["wall_s"])
-            walls = sorted(x["wall_s"] for x in ok_base)
-            print(f"\n  baseline {base.name} on the {d10:.0f} s drive (same machine, same run, best of "
-                  f"{len(ok_base)}: {', '.join(f'{w:.1f}' for w in walls)} s): wall {rb['wall_s']:.1f} s, "
-                  f"CPU {rb['cpu_s']:.1f} s, peak RSS {rb['rss_mb']:.0f} MB, real-time factor "
-                  f"{d10 / rb['wall_s']:.1f}x")
-            tb = rb.get("timings") or {}
-            tn = r10.get("timings") or {}
-            st = [k for k in tn if k != "total" and not k.startswith("cpu_")]
-            if tb and st:
-                print("    stage   CPU s now   baseline")
-                for k in sorted(st, key=lambda k: -tb.get(k, 0.0)):
-                    print(f"    {k:<10} {tn[k]:8.2f} {tb.get(k, float('nan')):10.2f}")
-            print(f"  now vs baseline: {rb['wall_s'] / r10['wall_s']:.2f}x faster (wall), "
-                  f"{rb['cpu_s'] / r10['cpu_s']:.2f}x less CPU, peak RSS "
-                  f"{r10['rss_mb'] / rb['rss_mb']:.2f} of the baseline's")
-    rtf = d10 / r10["wall_s"]
-    rtf_cpu = d10 / r10["cpu_s"]
-    print(f"  real-time factor on the {d10:.0f} s drive: {rtf:.1f}x wall, {rtf_cpu:.1f}x per CPU "
-          f"second, on one core: {'meets' if rtf >= TARGET_RTF else 'MISSES'} the "
-          f"{TARGET_RTF:.0f}x target (wall, start-up included; CPU time excludes waiting for a "
-          f"shared core)")
+        print("  (no 1-hour drive in this run)")
+    if r10 is None:
+        return
+    cols = [("default", r10)] + ([("no report", nr10)] if nr10 else [])
+    if b10 is not None:
+        cols.append(("base default", b10))
+    if bnr10 is not None:
+        cols.append(("base no report", bnr10))
+    print(f"\n  the {d10:.0f} s drive, best of {repeats} each (same machine, same run"
+          + (f"; baseline {base.name}" if base is not None else "") + "):")
+    _stage_table(d10, cols)
+    for name, now, bl in (("default command", r10, b10), ("--no-pdf --no-report", nr10, bnr10)):
+        if now is not None and bl is not None:
+            print(f"  {name}: now vs baseline {bl['wall_s'] / now['wall_s']:.2f}x faster (wall), "
+                  f"{bl['cpu_s'] / now['cpu_s']:.2f}x less CPU, peak RSS "
+                  f"{now['rss_mb'] / bl['rss_mb']:.2f} of the baseline's")
+    for name, now in (("default command (report, PDF, models)", r10), ("--no-pdf --no-report", nr10)):
+        if now is None:
+            continue
+        rtf, rtf_cpu = d10 / now["wall_s"], d10 / now["cpu_s"]
+        print(f"  real-time factor on the {d10:.0f} s drive, {name}: {rtf:.1f}x wall, {rtf_cpu:.1f}x per CPU "
+              f"second, on one core: {'meets' if rtf >= TARGET_RTF else 'MISSES'} the {TARGET_RTF:.0f}x target")
+    print("  (wall includes start-up; CPU time excludes waiting for a shared core)")
     print(f"  machine load (1-min average) at the end: {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} cores")
 

@@ -1,7 +1,9 @@
 """Benchmark of ``arcs process`` (issue 7 item 2): time per stage, real-time
 factor and peak RSS on a simulated drive with the full sensor set
 (profile 50 Hz x 541 beams, detail 370 Hz x 701 beams, IMU 250 Hz, CAN
-100 Hz), about 10 % of the distance under a ceiling; no --points, no PDF.
+100 Hz), about 10 % of the distance under a ceiling; the default command
+(report.html, report.pdf, model.ply, model.las; no --points): the stage
+table has the report's stages (report, pdf, las) and the models' (model).
 
 The drive is simulated by ``arcs simulate`` from
 tests/pipeline/scenes/bench_10min.toml (``quick``: its first 60 s); the
@@ -30,7 +32,7 @@ _CHILD = r"""
 import json, sys, time
 from arcs.pipeline.process import ProcessOptions, process_session
 t = time.perf_counter()
-r = process_session(sys.argv[1], sys.argv[2], ProcessOptions(report=True, pdf=False, quiet=True,
+r = process_session(sys.argv[1], sys.argv[2], ProcessOptions(report=True, pdf=True, quiet=True,
                     chunk_seconds=float(sys.argv[3])))
 print(json.dumps({"timings": r.timings, "distance_m": r.results["distance_m"],
                   "structures": len(r.results["structures"]), "model_points": r.n_model_points,
