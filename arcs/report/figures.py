@@ -186,13 +186,51 @@ def _cell_runs(px, py, size: float) -> tuple[str, int]:
     return d, int(a0.size)
 
 
+# a polyline's vertices left out lie within this many px of the line drawn
+POLYLINE_TOL_PX = 0.25
+
+
+def _simplify(px, py, tol: float = POLYLINE_TOL_PX, max_passes: int = 64) -> np.ndarray:
+    """Indices of the vertices of a polyline to draw: Douglas-Peucker run
+    breadth first (each pass splits every segment at its farthest vertex,
+    vectorised), with the first, last, lowest and highest vertices always
+    kept; every vertex left out lies within ``tol`` px of the line drawn.
+    All vertices when the passes run out."""
+    n = px.size
+    if n <= 3:
+        return np.arange(n)
+    keep = np.zeros(n, bool)
+    keep[[0, n - 1, int(np.argmin(py)), int(np.argmax(py))]] = True
+    j = np.arange(n)
+    for _ in range(max_passes):
+        k = np.flatnonzero(keep)
+        seg = np.minimum(np.searchsorted(k, j, side="right") - 1, k.size - 2)
+        a, b = k[seg], k[seg + 1]
+        dx, dy = px[b] - px[a], py[b] - py[a]
+        ll = dx * dx + dy * dy
+        t = np.clip(((px - px[a]) * dx + (py - py[a]) * dy) / np.where(ll > 0, ll, 1.0), 0.0, 1.0)
+        d = np.hypot(px - px[a] - t * dx, py - py[a] - t * dy)
+        d[keep] = 0.0
+        worst = np.maximum.reduceat(d, k[:-1])
+        cand = np.flatnonzero((d > tol) & (d == worst[seg]))
+        if not cand.size:
+            return k
+        first = cand[np.r_[True, seg[cand][1:] != seg[cand][:-1]]]
+        keep[first] = True
+    return j
+
+
 def _polyline(px, py, colour, width=1.2, dash="", clip="") -> str:
+    """A <polyline>, its vertices thinned to what shows (:func:`_simplify`:
+    within ``POLYLINE_TOL_PX`` px, the extremes kept)."""
     px, py = np.asarray(px, float), np.asarray(py, float)
     ok = np.isfinite(px) & np.isfinite(py)
     if ok.sum() < 2:
         return ""
-    pts = " ".join(np.char.add(np.char.add(np.char.mod("%.1f", px[ok]), ","),
-                               np.char.mod("%.1f", py[ok])).tolist())
+    px, py = px[ok], py[ok]
+    keep = _simplify(px, py)
+    pts = " ".join(np.char.add(np.char.add(np.char.mod("%.1f", px[keep]), ","),
+                               np.char.mod("%.1f", py[keep])).tolist())
     da = f' stroke-dasharray="{dash}"' if dash else ""
     cp = f' clip-path="url(#{clip})"' if clip else ""
     return (f'<polyline points="{pts}" fill="none" stroke="{colour}" stroke-width="{width}"'

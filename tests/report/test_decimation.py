@@ -183,3 +183,38 @@ def test_cell_runs_cover_exactly_the_occupied_cells():
     assert len(SEG.findall(d)) == n
     assert cells == set(zip(np.floor(px / 2.0).astype(int).tolist(), np.floor(py / 2.0).astype(int).tolist(),
                             strict=True))
+
+
+def _dist_to_polyline(px, py, qx, qy):
+    """Distance of each (px, py) to the polyline through (qx, qy)."""
+    ax, ay, bx, by = qx[:-1], qy[:-1], qx[1:], qy[1:]
+    dx, dy = bx - ax, by - ay
+    ll = np.where(dx * dx + dy * dy > 0, dx * dx + dy * dy, 1.0)
+    t = np.clip(((px[:, None] - ax) * dx + (py[:, None] - ay) * dy) / ll, 0.0, 1.0)
+    return np.min(np.hypot(px[:, None] - ax - t * dx, py[:, None] - ay - t * dy), axis=1)
+
+
+def test_profile_line_thinned_within_the_tolerance_and_keeps_the_minimum():
+    rng = np.random.default_rng(7)
+    ch = np.linspace(1000.0, 1700.0, 1401)
+    cl = 4.9 + 0.05 * np.sin(ch / 40.0) + 0.0003 * rng.standard_normal(ch.size)
+    cl[611] = 4.62                                        # the lane minimum, one bin
+    ld = LaneDetail(1, profile_chainage_m=ch, profile_clearance_m=cl)
+    det = StructureDetail(3, lanes={1: ld})
+    lanes = [{"lane": 1, "clearance_m": 4.62, "chainage_m": float(ch[611])}]
+    svg = figures.profile_svg(det, lanes, UNITS, sid=3)
+    pts = re.findall(rf'<polyline points="([^"]*)" fill="none" stroke="{figures.LANE_COLOURS[0]}"', svg)
+    assert len(pts) == 1
+    q = np.array([p.split(",") for p in pts[0].split()], float)
+    assert len(q) < ch.size / 2                          # thinned
+    # pixel map from the drawn ends (first and last chainage) and the marked minimum
+    circ = re.search(r'<circle cx="([\d.]+)" cy="([\d.]+)" r="4.5"', svg)
+    mx, my = float(circ.group(1)), float(circ.group(2))
+    sx = (q[-1, 0] - q[0, 0]) / (ch[-1] - ch[0])
+    assert mx == pytest.approx(q[0, 0] + (ch[611] - ch[0]) * sx, abs=0.15)
+    # the minimum is a vertex of the line drawn
+    assert np.min(np.hypot(q[:, 0] - mx, q[:, 1] - my)) < 0.15
+    sy = (my - q[0, 1]) / (4.62 - cl[0])
+    px, py = q[0, 0] + (ch - ch[0]) * sx, q[0, 1] + (cl - cl[0]) * sy
+    # every vertex left out within the stated tolerance (+ the 0.1 px rounding)
+    assert _dist_to_polyline(px, py, q[:, 0], q[:, 1]).max() <= figures.POLYLINE_TOL_PX + 0.15
