@@ -314,6 +314,8 @@ def _stage_table(d: float, cols: list[tuple[str, dict]]) -> None:
     print(f"    {'(child CPU)':<18s} " + "".join(f"{r['cpu_s']:16.2f}" for _, r in cols))
     print(f"    {'x real time':<18s} " + "".join(f"{d / r['wall_s']:15.1f}x" for _, r in cols)
           + "   (wall, start-up included)")
+    print(f"    {'x real time, CPU':<18s} " + "".join(f"{d / r['cpu_s']:15.1f}x" for _, r in cols)
+          + "   (per CPU second of the child)")
 
 
 def _durations(quick: bool) -> tuple[float, ...]:
