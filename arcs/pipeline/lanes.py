@@ -484,7 +484,7 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 min_hits: int = 6, min_len_m: float = 2.0, lane_w_m: float = 3.5,
                 delta_m: float = 0.6, ext_m: float = 12.0, edge_tol_m: float = 1.0,
                 max_tracks: int = 64, infer_hidden: bool = True, straddle_m: float = 0.8,
-                straddle_len_m: float = 30.0, core_win_m: float = 6.0, core_frac: float = 0.05,
+                straddle_len_m: float = 30.0, straddle_core_m: float = 0.4, core_win_m: float = 6.0, core_frac: float = 0.05,
                 core_tol_m: float = 0.05, core_min: int = 2,
                 unseen: tuple = ()) -> LaneModel:
     """Track line candidates along the drive and give every cross-section
@@ -508,6 +508,8 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         dashes of a faded separator do, seams now and then within the gate
         do not (:func:`_line_pieces`).
     lane_w_m, delta_m : distance selector, Eq. 11.
+    straddle_core_m : a line drawn this close to the vehicle's centre counts
+        as in view (:func:`_support_pieces`): nobody drives along on a line.
     ext_m : how far before its first (after its last) detection a line is
         drawn (half the dash period and more).
     edge_tol_m : the outermost line is the road's edge line when it lies
@@ -594,8 +596,11 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         # held as its window of cross-sections (NaN outside it): a survey
         # hour has ~10^5 cross-sections and hundreds of line segments
         f = np.flatnonzero(np.isfinite(vals))
-        lines.append((hk.size, w0 + int(f[0]), vals[f[0]:f[-1] + 1].copy()) if f.size else
-                     (hk.size, w0, vals[:0]))
+        if f.size:
+            lines += _support_pieces(w0 + int(f[0]), vals[f[0]:f[-1] + 1], c_scan, c_v, s_mono, vlo,
+                                     vhi, blind_lo, blind_hi, min_hits=min_hits, ext_m=ext_m,
+                                     die_m=die_m, straddle_m=straddle_core_m,
+                                     straddle_len_m=straddle_len_m)
     dhist = d
     # stage two: distance selector (Eq. 11) against stronger lines
     # (compared where both windows overlap: elsewhere one of them is NaN)
@@ -771,6 +776,77 @@ def _longest_run(s, m):
     edges = np.flatnonzero(np.diff(np.r_[0, m.astype(int), 0]))
     a, e = edges[::2], edges[1::2] - 1
     return float(np.max(s[e] - s[a]))
+
+
+def _support_pieces(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m: float = 0.08,
+                    flank_m: tuple = (0.2, 0.5), win_m: float = 15.0, contrast: float = 3.0,
+                    min_in: int = 2, min_hits: int = 6, ext_m: float = 12.0, die_m: float = 40.0,
+                    straddle_m: float = 0.4, straddle_len_m: float = 30.0):
+    """The pieces of a drawn line (window of cross-sections from ``w0``,
+    path-frame offsets ``vals``) that the candidates support: (hits, w0,
+    vals) each.
+
+    A painted line is a ridge of candidates across the road: within
+    ``tol_m`` of it there are ``contrast`` times more candidates per metre
+    of width than in the bands ``flank_m`` either side of it (over
+    +-``win_m`` of chainage).  A textured verge or a gravel shoulder gives
+    candidates everywhere and no ridge: a track that wandered over them is
+    no line, however many hits it collected.  A cross-section supports the
+    line where it holds a candidate on it and the ridge stands there.
+
+    The line is drawn ``ext_m`` of chainage in view beyond its supports,
+    and across a gap between two of them no longer than ``die_m`` in view
+    (dashes, faded paint).  Not in view (the blind sector, beyond the seen
+    road) the line persists; under the vehicle (within ``straddle_m``) for
+    more than ``straddle_len_m`` it counts as in view: a lane change
+    crosses a line in a few metres and a driver does not straddle one, so a
+    line drawn there all along with no support is a line carried on with a
+    wrong lateral offset of the vehicle (before a lane change), not a line.
+    """
+    n = vals.size
+    if n == 0:
+        return []
+    ka, kb = np.searchsorted(c_scan, [w0, w0 + n])
+    cx = c_scan[ka:kb] - w0
+    with np.errstate(invalid="ignore"):
+        dv = np.abs(c_v[ka:kb] - vals[cx])
+        on = dv <= tol_m
+        side = (dv >= flank_m[0]) & (dv <= flank_m[1])
+    inb = np.bincount(cx[on], minlength=n)
+    fl = np.bincount(cx[side], minlength=n)
+    s = s_mono[w0:w0 + n]
+    ci, cf = np.r_[0, np.cumsum(inb)], np.r_[0, np.cumsum(fl)]
+    lo = np.searchsorted(s, s - win_m, side="left")
+    hi = np.searchsorted(s, s + win_m, side="right")
+    n_on = ci[hi] - ci[lo]
+    n_bg = (cf[hi] - cf[lo]) * tol_m / (flank_m[1] - flank_m[0])    # same width as the band
+    supp = (inb > 0) & (n_on >= np.maximum(min_in, contrast * n_bg))
+    if not supp.any():
+        return []
+    x = slice(w0, w0 + n)
+    with np.errstate(invalid="ignore"):
+        view = ((vals >= vlo[x] + 0.1) & (vals <= vhi[x] - 0.1)
+                & ~((vals > blo[x] - 0.1) & (vals < bhi[x] + 0.1)))
+        under = np.abs(vals) < straddle_m
+    # under the vehicle longer than a lane change takes to cross a line
+    ue = np.flatnonzero(np.diff(np.r_[0, under.astype(int), 0]))
+    for a, b in zip(ue[::2], ue[1::2], strict=True):
+        if s[b - 1] - s[a] > straddle_len_m:
+            view[a:b] = True
+    seen = np.r_[0.0, np.cumsum(np.where(view[1:], np.diff(s), 0.0))]
+    idx = np.arange(n)
+    prev = np.maximum.accumulate(np.where(supp, idx, -1))
+    nxt = np.minimum.accumulate(np.where(supp, idx, n)[::-1])[::-1]
+    d_prev = np.where(prev >= 0, seen - seen[np.maximum(prev, 0)], np.inf)
+    d_next = np.where(nxt < n, seen[np.minimum(nxt, n - 1)] - seen, np.inf)
+    keep = np.isfinite(vals) & ((np.minimum(d_prev, d_next) <= ext_m) | (d_prev + d_next <= die_m))
+    edges = np.flatnonzero(np.diff(np.r_[0, keep.astype(int), 0]))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        hits = int(np.sum(inb[a:b][supp[a:b]]))
+        if hits >= min_hits:
+            out.append((hits, w0 + int(a), vals[a:b].copy()))
+    return out
 
 
 def _overlap_sep(w0, vals, u0, other):
