@@ -99,6 +99,11 @@ DEFAULTS = dict(
     lane_width_m=3.5,       # Eq. 11
     lane_delta_m=0.6,
     n_candidates=200,       # lowest points per lane and sensor that get a local fit
+    # ... and the lowest this many in every candidate_bin_m across the lane: the
+    # quick height above a scan's road profile is tilted where that profile
+    # leans on a wall's foot or on one side of the road only (a tunnel driven
+    # with the far edge unseen), and the lowest overall would all lie at one side
+    n_candidates_bin=40, candidate_bin_m=0.5,
     # neighbourhood of the underside fit: along (m), across (m)
     fit_rad_s=dict(profile=0.85, detail=0.15),
     fit_rad_v=dict(profile=0.15, detail=0.06),
@@ -325,6 +330,25 @@ class _Groups:
 def _s_of(ov, idx):
     """Contract chainage of the structure points ``idx`` (sh + ds)."""
     return ov["sh"][idx] + ov["ds"][idx]
+
+
+def _candidates(ck, hq, v, n_all: int, n_bin: int, bin_m: float):
+    """The points ``ck`` that get a local fit: the ``n_all`` lowest by the
+    quick clearance ``hq``, and the ``n_bin`` lowest of every ``bin_m``
+    band across the road (lateral ``v``)."""
+    if ck.size <= n_all:
+        return ck
+    q = np.asarray(hq[ck], float)
+    low = np.argpartition(q, n_all - 1)[:n_all]
+    if n_bin <= 0:
+        return ck[low]
+    b = np.floor(np.asarray(v[ck], float) / bin_m).astype(np.int64)
+    o = np.lexsort((q, b))                       # by band, then lowest first
+    bs = b[o]
+    first = np.r_[0, np.flatnonzero(bs[1:] != bs[:-1]) + 1]
+    rank = np.arange(o.size) - np.repeat(first, np.diff(np.r_[first, o.size]))
+    pick = np.union1d(low, o[rank < n_bin])
+    return ck[pick]
 
 
 @njit(cache=True)
@@ -1418,8 +1442,8 @@ class Analyser:
             if ck.size == 0:
                 continue
             # candidates: lowest raw clearances (the minimum must be among them)
-            nc = min(o["n_candidates"], ck.size)
-            ck = ck[np.argpartition(ov["hq"][ck], nc - 1)[:nc]]
+            ck = _candidates(ck, ov["hq"], ov["v"], o["n_candidates"], o["n_candidates_bin"],
+                             o["candidate_bin_m"])
             picks.append((k, role, pk, ck, along))
         # every query into a sensor's neighbour index (its own fits, the
         # detail scanner's look at the profile candidates) lies within a fit
