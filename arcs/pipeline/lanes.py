@@ -41,7 +41,12 @@ import warnings
 import numpy as np
 from numba import njit
 
-__all__ = ["line_candidates", "track_lines", "LaneModel"]
+__all__ = ["line_candidates", "track_lines", "LaneModel", "SOURCE_NAMES"]
+
+# where a lane boundary comes from (LaneModel.source)
+SRC_NONE, SRC_LINE, SRC_EDGE, SRC_WIDTH, SRC_FACTS = 0, 1, 2, 3, 4
+SOURCE_NAMES = {SRC_LINE: "line", SRC_EDGE: "road_edge", SRC_WIDTH: "lane_width",
+                SRC_FACTS: "road_facts"}
 
 
 def line_candidates(v, sh, rem, road, *, rvr: float = 0.5, max_width_m: float = 0.35,
@@ -422,8 +427,21 @@ class LaneModel:
         self.lines = lines
         self.left_edge = left_edge
         self.right_edge = right_edge
-        self.inferred = np.zeros(bounds.shape, bool)   # boundary never seen, inferred
+        # where each boundary comes from (SRC_*): a painted line, the seen
+        # road's edge, the lane width from a line (never seen), the road facts
+        self.source = np.where(np.isfinite(bounds), SRC_LINE, SRC_NONE).astype(np.int8)
         self.d = np.zeros(sh.shape)
+
+    @property
+    def inferred(self):
+        """Boundaries never seen: placed at the lane width or from the road facts."""
+        return (self.source == SRC_WIDTH) | (self.source == SRC_FACTS)
+
+    @inferred.setter
+    def inferred(self, value):
+        value = np.asarray(value, bool)
+        self.source = np.where(value, SRC_WIDTH, np.where(np.isfinite(self.bounds), SRC_LINE, SRC_NONE)
+                               ).astype(np.int8)
 
     @property
     def n_lanes(self):
@@ -484,7 +502,7 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 min_hits: int = 6, min_len_m: float = 2.0, lane_w_m: float = 3.5,
                 delta_m: float = 0.6, ext_m: float = 12.0, edge_tol_m: float = 1.0,
                 max_tracks: int = 64, infer_hidden: bool = True, straddle_m: float = 0.8,
-                straddle_len_m: float = 30.0, straddle_core_m: float = 0.4, core_win_m: float = 6.0, core_frac: float = 0.05,
+                straddle_len_m: float = 30.0, straddle_core_m: float = 0.2, core_win_m: float = 6.0, core_frac: float = 0.05,
                 core_tol_m: float = 0.05, core_min: int = 2,
                 unseen: tuple = ()) -> LaneModel:
     """Track line candidates along the drive and give every cross-section
@@ -608,21 +626,13 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     # tracker lost it and started it again): it extends that line
     lines.sort(key=lambda x: -x[0])
     acc = []
-    for hits, w0, vals in lines:
-        good = True
-        for _, u0, other in acc:
-            sep = _overlap_sep(w0, vals, u0, other)
-            if sep is None or sep <= gate_m:       # elsewhere, or the same line
-                continue
-            nn = max(round(sep / lane_w_m), 1)
-            if abs(sep - nn * lane_w_m) > delta_m and sep < lane_w_m * 4:
-                good = False
-                break
-        if not good:
+    for line in lines:
+        line = _select(line, acc, gate_m, lane_w_m, delta_m)
+        if line is None:
             continue
         # join every accepted piece of the same line (the first one's values
         # win over the new piece's; the joined line may reach further pieces)
-        line, new = (hits, w0, vals), True
+        new = True
         q = 0
         while q < len(acc):
             sep = _overlap_sep(line[1], line[2], acc[q][1], acc[q][2])
@@ -632,9 +642,10 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
                 continue
             q += 1
         acc.append(line)
+    acc = [a for a in acc if np.isfinite(a[2]).sum() >= 2]
     L = max(len(acc), 1)
     M = np.full((n, L), np.nan)
-    for k, (_, w0, vals) in enumerate(acc):
+    for k, (_, w0, vals, _ev) in enumerate(acc):
         M[w0:w0 + vals.size, k] = vals
     M = -np.sort(-M, axis=1)          # NaN last, left (largest v) first
     # borders: the outermost lines; the road edge only where no line is seen
@@ -676,29 +687,30 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     left_col = np.where(left_is_line, np.nan, np.where(np.isfinite(hid_l), hid_l, le))
     right_col = np.where(right_is_line, np.nan, np.where(np.isfinite(hid_r), hid_r, re))
     B = np.concatenate([left_col[:, None], M, right_col[:, None]], axis=1)
-    inferred = np.zeros(B.shape, bool)
-    inferred[:, 0] = np.isfinite(hid_l) & ~left_is_line
-    inferred[:, -1] = np.isfinite(hid_r) & ~right_is_line
+    src = np.full(B.shape, SRC_LINE, np.int8)
+    src[:, 0] = np.where(np.isfinite(hid_l) & ~left_is_line, SRC_WIDTH, SRC_EDGE)
+    src[:, -1] = np.where(np.isfinite(hid_r) & ~right_is_line, SRC_WIDTH, SRC_EDGE)
     o = np.argsort(np.where(np.isfinite(B), -B, np.inf), axis=1, kind="stable")
     B = np.take_along_axis(B, o, axis=1)
-    inferred = np.take_along_axis(inferred, o, axis=1)
+    src = np.take_along_axis(src, o, axis=1)
     if infer_hidden:
         H = _hidden_separators(B, dhist, vlo, vhi, blind_lo, blind_hi, sc_sh, lane_w_m, delta_m,
                                die_m, straddle_m, straddle_len_m)
         if H.shape[1]:
             B = np.concatenate([B, H], axis=1)
-            inferred = np.concatenate([inferred, np.isfinite(H)], axis=1)
+            src = np.concatenate([src, np.full(H.shape, SRC_WIDTH, np.int8)], axis=1)
             o = np.argsort(np.where(np.isfinite(B), -B, np.inf), axis=1, kind="stable")
             B = np.take_along_axis(B, o, axis=1)
-            inferred = np.take_along_axis(inferred, o, axis=1)
+            src = np.take_along_axis(src, o, axis=1)
+    src = np.where(np.isfinite(B), src, SRC_NONE).astype(np.int8)
     # every row holds its finite values first: the columns past the widest
     # row are NaN throughout (a long drive accepts many line segments, a
     # cross-section crosses a few of them)
     wb = max(int(np.max(np.sum(np.isfinite(B), axis=1), initial=0)), 1)
     wm = max(int(np.max(np.sum(np.isfinite(M), axis=1), initial=0)), 1)
-    B, inferred, M = B[:, :wb].copy(), inferred[:, :wb].copy(), M[:, :wm].copy()
+    B, src, M = B[:, :wb].copy(), src[:, :wb].copy(), M[:, :wm].copy()
     lm = LaneModel(sc_sh, B, M, le, re)
-    lm.inferred = inferred
+    lm.source = src
     lm.d = dhist
     return lm
 
@@ -780,7 +792,7 @@ def _longest_run(s, m):
 
 def _support_pieces(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m: float = 0.08,
                     flank_m: tuple = (0.2, 0.5), win_m: float = 15.0, contrast: float = 3.0,
-                    min_in: int = 2, min_hits: int = 6, ext_m: float = 12.0, die_m: float = 40.0,
+                    min_in: int = 3, min_hits: int = 6, ext_m: float = 12.0, die_m: float = 40.0,
                     straddle_m: float = 0.4, straddle_len_m: float = 30.0):
     """The pieces of a drawn line (window of cross-sections from ``w0``,
     path-frame offsets ``vals``) that the candidates support: (hits, w0,
@@ -789,14 +801,15 @@ def _support_pieces(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m:
     A painted line is a ridge of candidates across the road: within
     ``tol_m`` of it there are ``contrast`` times more candidates per metre
     of width than in the bands ``flank_m`` either side of it (over
-    +-``win_m`` of chainage).  A textured verge or a gravel shoulder gives
+    +-``win_m`` of chainage), and more than three standard deviations of
+    the flanks' count (at least ``min_in``).  A textured verge or a gravel shoulder gives
     candidates everywhere and no ridge: a track that wandered over them is
     no line, however many hits it collected.  A cross-section supports the
     line where it holds a candidate on it and the ridge stands there.
 
-    The line is drawn ``ext_m`` of chainage in view beyond its supports,
-    and across a gap between two of them no longer than ``die_m`` in view
-    (dashes, faded paint).  Not in view (the blind sector, beyond the seen
+    The line is drawn up to ``die_m`` of chainage in view from its
+    supports (the tracker's own rule: dashes, faded paint, a line first
+    seen just after a lane change that carried it from under the vehicle).  Not in view (the blind sector, beyond the seen
     road) the line persists; under the vehicle (within ``straddle_m``) for
     more than ``straddle_len_m`` it counts as in view: a lane change
     crosses a line in a few metres and a driver does not straddle one, so a
@@ -820,7 +833,8 @@ def _support_pieces(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m:
     hi = np.searchsorted(s, s + win_m, side="right")
     n_on = ci[hi] - ci[lo]
     n_bg = (cf[hi] - cf[lo]) * tol_m / (flank_m[1] - flank_m[0])    # same width as the band
-    supp = (inb > 0) & (n_on >= np.maximum(min_in, contrast * n_bg))
+    # a ridge, not a fluctuation of the verge's candidates (3 of their sigma)
+    supp = (inb > 0) & (n_on >= np.maximum(min_in, contrast * n_bg + 3.0 * np.sqrt(n_bg)))
     if not supp.any():
         return []
     x = slice(w0, w0 + n)
@@ -839,13 +853,18 @@ def _support_pieces(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m:
     nxt = np.minimum.accumulate(np.where(supp, idx, n)[::-1])[::-1]
     d_prev = np.where(prev >= 0, seen - seen[np.maximum(prev, 0)], np.inf)
     d_next = np.where(nxt < n, seen[np.minimum(nxt, n - 1)] - seen, np.inf)
-    keep = np.isfinite(vals) & ((np.minimum(d_prev, d_next) <= ext_m) | (d_prev + d_next <= die_m))
+    keep = np.isfinite(vals) & (np.minimum(d_prev, d_next) <= die_m)
+    # evidence: within ext_m of chainage of a support (seen or not)
+    sp = np.flatnonzero(supp)
+    j = np.clip(np.searchsorted(s[sp], s), 1, sp.size - 1) if sp.size > 1 else np.zeros(n, int)
+    near = np.minimum(np.abs(s - s[sp[np.maximum(j - 1, 0)]]), np.abs(s - s[sp[np.minimum(j, sp.size - 1)]]))
+    evid = near <= ext_m
     edges = np.flatnonzero(np.diff(np.r_[0, keep.astype(int), 0]))
     out = []
     for a, b in zip(edges[::2], edges[1::2], strict=True):
         hits = int(np.sum(inb[a:b][supp[a:b]]))
         if hits >= min_hits:
-            out.append((hits, w0 + int(a), vals[a:b].copy()))
+            out.append((hits, w0 + int(a), vals[a:b].copy(), evid[a:b].copy()))
     return out
 
 
@@ -864,15 +883,56 @@ def _overlap_sep(w0, vals, u0, other):
 
 
 def _merge_line(a, b):
-    """One line from two pieces of it (hits, window start, values): the
-    union of their windows, ``a``'s values where it has them."""
-    (ha, ua, va), (hb, ub, vb) = a, b
+    """One line from two pieces of it (hits, window start, values,
+    evidence): the union of their windows, ``a``'s values where it has them."""
+    (ha, ua, va, ea), (hb, ub, vb, eb) = a, b
     lo, hi = min(ua, ub), max(ua + va.size, ub + vb.size)
     out = np.full(hi - lo, np.nan)
+    ev = np.zeros(hi - lo, bool)
     out[ub - lo:ub - lo + vb.size] = vb
+    ev[ub - lo:ub - lo + vb.size] = eb
     keep = np.isfinite(va)
     out[ua - lo:ua - lo + va.size][keep] = va[keep]
-    return (ha + hb, lo, out)
+    ev[ua - lo:ua - lo + va.size][keep] = ea[keep]
+    return (ha + hb, lo, out, ev)
+
+
+def _select(line, acc, gate_m, W, delta_m):
+    """Stage two's distance selector (Eq. 11) for one line against the
+    stronger lines accepted (``acc``, changed in place): where the two are
+    drawn together at a spacing that fits no number of lanes, the one with
+    less evidence there (cross-sections near its own supports) gives way
+    over that stretch, not everywhere: a line carried unseen (in the blind
+    sector, before a lane change) yields to one painted there, and a
+    stronger line seen elsewhere does not erase a weaker one where it alone
+    is seen.  Returns the line (maybe cut) or None."""
+    hits, w0, vals, ev = line
+    q = 0
+    while q < len(acc):
+        _h, u0, other, oev = acc[q]
+        sep = _overlap_sep(w0, vals, u0, other)
+        if sep is None or sep <= gate_m:       # elsewhere, or the same line
+            q += 1
+            continue
+        nn = max(round(sep / W), 1)
+        if not (abs(sep - nn * W) > delta_m and sep < W * 4):
+            q += 1
+            continue
+        lo, hi = max(w0, u0), min(w0 + vals.size, u0 + other.size)
+        a = slice(lo - w0, hi - w0)
+        b = slice(lo - u0, hi - u0)
+        both = np.isfinite(vals[a]) & np.isfinite(other[b])
+        if np.sum(ev[a] & both) > np.sum(oev[b] & both):
+            other = other.copy()
+            other[b][both] = np.nan                # the accepted one yields here
+            acc[q] = (_h, u0, other, oev)
+        else:
+            vals = vals.copy()
+            vals[a][both] = np.nan
+            if np.isfinite(vals).sum() < 2:
+                return None
+        q += 1
+    return (hits, w0, vals, ev)
 
 
 @njit(cache=True)
@@ -1049,3 +1109,231 @@ def _nanmax_rows(a):
     ok = np.isfinite(a)
     out = np.max(np.where(ok, a, -np.inf), axis=1)
     return np.where(ok.any(axis=1), out, np.nan)
+
+
+@njit(cache=True)
+def _facts_kernel(B, src, n_f, w_f, match_m):
+    """Per cross-section, the boundaries the road facts give (see
+    :func:`apply_road_facts`): (bounds (n, K), source (n, K), ok (n,))."""
+    n, L = B.shape
+    K = int(np.max(n_f)) + 1 if n > 0 else 1
+    out = np.full((n, K), np.nan)
+    osrc = np.zeros((n, K), np.int8)
+    ok = np.zeros(n, np.bool_)
+    for r in range(n):
+        nl = n_f[r]
+        if nl <= 0:
+            continue
+        W = w_f[r]
+        best = -1e18
+        ba = 0.0
+        for i in range(L):                       # anchor: boundary i is grid position j
+            bi = B[r, i]
+            if bi != bi:
+                continue
+            for j in range(nl + 1):
+                a = bi + j * W                   # grid: a - m W, m = 0..nl
+                if not (a > 0.0 and a - nl * W < 0.0):
+                    continue                     # the vehicle drives on the road
+                score = 0.0
+                for k in range(L):
+                    bk = B[r, k]
+                    if bk != bk:
+                        continue
+                    m = round((a - bk) / W)
+                    e = abs(a - m * W - bk)
+                    if m < 0 or m > nl or e > match_m:
+                        continue
+                    score += (10.0 if src[r, k] == 1 else 1.0) - e
+                if score > best:
+                    best = score
+                    ba = a
+        if best <= -1e17:
+            continue
+        ok[r] = True
+        for m in range(nl + 1):
+            g = ba - m * W
+            out[r, m] = g
+            osrc[r, m] = 4
+            eb = match_m
+            for k in range(L):                   # a boundary seen there keeps its place
+                bk = B[r, k]
+                if bk == bk and abs(bk - g) <= eb:
+                    eb = abs(bk - g)
+                    out[r, m] = bk
+                    osrc[r, m] = src[r, k]
+    return out, osrc, ok
+
+
+def apply_road_facts(lm: LaneModel, s, facts, *, match_m: float = 0.3, delta_m: float = 0.6,
+                     min_len_m: float = 20.0) -> list[dict]:
+    """Make the lane model obey what the survey crew wrote down.
+
+    ``facts``: :class:`arcs.session.RoadFact` (``[[road]]``), sorted by
+    ``from_chainage_m``; ``s``: the contract chainage of every cross-section.
+    Where a fact holds, the boundaries are ``lanes + 1`` places
+    ``lane_width_m`` apart that include the vehicle's own place (it drives
+    on the road), placed on the boundaries seen (painted lines first, each
+    within ``match_m`` of its place; a boundary seen keeps its own place,
+    the others are ``road_facts``).  The facts win; where the data
+    contradict them (another lane count, a lane width more than ``delta_m``
+    off between two painted lines, a painted line between two places) over
+    more than ``min_len_m`` of chainage, the fact's report says so.
+
+    Returns one report per fact: ``from_chainage_m``, ``lanes``,
+    ``lane_width_m``, ``applied_m`` (chainage where it set the lanes),
+    ``contradicted_m`` and, when contradicted, ``warning``.
+    """
+    s = np.asarray(s, float)
+    n = s.size
+    if not facts or n == 0:
+        return []
+    starts = np.array([f.from_chainage_m for f in facts])
+    k = np.searchsorted(starts, s, side="right") - 1
+    has = k >= 0
+    n_f = np.where(has, np.array([f.lanes for f in facts])[np.maximum(k, 0)], 0).astype(np.int64)
+    w_f = np.where(has, np.array([f.lane_width_m for f in facts])[np.maximum(k, 0)], 0.0)
+    B, src = lm.bounds, lm.source
+    nb = np.sum(np.isfinite(B), axis=1)
+    n_model = np.maximum(nb - 1, 0)
+    # contradictions of the data (before the facts are applied)
+    is_line = src == SRC_LINE
+    with np.errstate(invalid="ignore"):
+        gaps = B[:, :-1] - B[:, 1:]
+        both = is_line[:, :-1] & is_line[:, 1:]
+        wmax = np.where(w_f > 0, w_f, 1.0)[:, None]
+        m_g = np.round(gaps / wmax)
+        bad_w = both & np.isfinite(gaps) & ((m_g < 1) | (np.abs(gaps - m_g * wmax) > delta_m * np.maximum(m_g, 1)))
+    contra_count = has & (n_model != n_f) & (n_model > 0)
+    contra_width = has & bad_w.any(axis=1)
+    G, gsrc, ok = _facts_kernel(np.ascontiguousarray(B), np.ascontiguousarray(src), n_f, w_f, match_m)
+    # painted lines the facts have no place for (within the road's span)
+    unexplained = np.zeros(n, bool)
+    if G.shape[1]:
+        with np.errstate(invalid="ignore"):
+            d = np.abs(B[:, :, None] - G[:, None, :])
+            near = np.nanmin(np.where(np.isfinite(d), d, np.inf), axis=2) <= match_m
+            inside = (B < np.nanmax(G, axis=1)[:, None] - match_m) & (B > np.nanmin(G, axis=1)[:, None] + match_m)
+        unexplained = ok & np.any(is_line & inside & ~near, axis=1)
+    ds = np.r_[0.0, np.abs(np.diff(s))]
+    reports = []
+    for j, f in enumerate(facts):
+        m = has & (k == j)
+        rep = dict(from_chainage_m=f.from_chainage_m, lanes=f.lanes, lane_width_m=f.lane_width_m,
+                   applied_m=round(float(ds[m & ok].sum()), 1))
+        parts = []
+        for name, c in (("lanes", contra_count), ("width", contra_width), ("line", unexplained)):
+            L = float(ds[m & c].sum())
+            if L > min_len_m:
+                parts.append((name, L))
+        rep["contradicted_m"] = round(float(ds[m & (contra_count | contra_width | unexplained)].sum()), 1)
+        if parts:
+            seen = np.bincount(n_model[m & contra_count]).argmax() if (m & contra_count).any() else f.lanes
+            words = {"lanes": f"{int(seen)} lanes seen", "width": "painted lines at another lane width",
+                     "line": "a painted line between the lanes given"}
+            rep["warning"] = (f"road facts from {f.from_chainage_m:g} m ({f.lanes} lanes of "
+                              f"{f.lane_width_m:g} m) contradicted by the data: "
+                              + ", ".join(f"{words[p]} over {L:.0f} m" for p, L in parts)
+                              + "; the facts are used")
+        if not (m & ok).any() and m.any():
+            rep["warning"] = (f"road facts from {f.from_chainage_m:g} m: no boundary seen to place "
+                              f"them on; the lanes seen are used")
+        reports.append(rep)
+    if ok.any():
+        K = max(G.shape[1], B.shape[1])
+        nb2 = np.full((n, K), np.nan)
+        ns2 = np.zeros((n, K), np.int8)
+        nb2[:, :B.shape[1]] = B
+        ns2[:, :B.shape[1]] = src
+        nb2[ok] = np.nan
+        ns2[ok] = SRC_NONE
+        nb2[ok, :G.shape[1]] = G[ok]
+        ns2[ok, :G.shape[1]] = gsrc[ok]
+        lm.bounds, lm.source = nb2, ns2
+        lm._table = None
+    return reports
+
+
+@njit(cache=True)
+def _walled_kernel(B, src, ol, orr, keep_m, min_lane_m):
+    """drop_walled_lanes per cross-section (in place); lanes dropped per row."""
+    n, L = B.shape
+    dropped = np.zeros(n, np.int64)
+    for r in range(n):
+        nb = 0
+        while nb < L and B[r, nb] == B[r, nb]:
+            nb += 1
+        if nb < 2:
+            continue
+        lo = 0
+        hi = nb - 1
+        w = ol[r]
+        if w == w:
+            while lo + 1 < hi and B[r, lo] > w - keep_m and min(B[r, lo], w) - B[r, lo + 1] < min_lane_m:
+                lo += 1
+        w = orr[r]
+        if w == w:
+            while hi - 1 > lo and B[r, hi] < w + keep_m and B[r, hi - 1] - max(B[r, hi], w) < min_lane_m:
+                hi -= 1
+        if lo == 0 and hi == nb - 1:
+            continue
+        if not (B[r, lo] > 0.0 and B[r, hi] < 0.0):
+            continue                           # never the lane the vehicle drives in
+        k = hi - lo + 1
+        for j in range(L):
+            if j < k:
+                B[r, j] = B[r, lo + j]
+                src[r, j] = src[r, lo + j]
+            else:
+                B[r, j] = np.nan
+                src[r, j] = 0
+        dropped[r] = nb - k
+    return dropped
+
+
+def drop_walled_lanes(lm: LaneModel, obst_l, obst_r, *, keep_m: float = 0.3,
+                      min_lane_m: float = 2.5, win: int = 11) -> np.ndarray:
+    """Lanes beyond the things beside the road are no lanes.
+
+    ``obst_l`` / ``obst_r``: per cross-section the innermost place (path
+    frame) on the left / right where something stands beside the road (a
+    wall, a kerb, a guard rail, a pier: points between a few decimetres and
+    a vehicle's height above the road); NaN where nothing.  Taken as a
+    running median over ``win`` cross-sections (one stray echo is no wall)
+    and kept on the model (``obst_left`` / ``obst_right``).  An outermost
+    lane that reaches beyond it (its outer boundary more than ``keep_m``
+    past it) and of which less than ``min_lane_m`` lies inside it is
+    dropped, with its outer boundary; never the lane the vehicle drives in.
+
+    Returns (n,) the number of lanes dropped per cross-section.
+    """
+    ol = rolling_median(np.asarray(obst_l, float), win)
+    orr = rolling_median(np.asarray(obst_r, float), win)
+    lm.obst_left, lm.obst_right = ol, orr
+    B = np.ascontiguousarray(lm.bounds, float)
+    src = np.ascontiguousarray(lm.source, np.int8)
+    dropped = _walled_kernel(B, src, ol, orr, keep_m, min_lane_m)
+    lm.bounds, lm.source = B, src
+    lm._table = None
+    return dropped
+
+
+def persistent_beside(sh, obst_l, obst_r, len_m: float = 30.0):
+    """Things beside the road that stay there (a wall, a guard rail, a
+    pier), not a vehicle passing: per cross-section the farthest of the
+    innermost places seen over +-``len_m``/2 of chainage (a vehicle
+    alongside leaves the view within that; a wall does not).  NaN where the
+    side was clear at some cross-section there."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    sh = np.asarray(sh, float)
+    n = sh.size
+    if n < 2:
+        return np.asarray(obst_l, float), np.asarray(obst_r, float)
+    step = float(np.median(np.abs(np.diff(sh)))) or 0.1
+    k = int(min(max(len_m / max(step, 1e-3), 1), 4001)) | 1
+    ol = np.where(np.isfinite(obst_l), obst_l, np.inf)
+    orr = np.where(np.isfinite(obst_r), obst_r, -np.inf)
+    ol = maximum_filter1d(ol, k, mode="nearest")
+    orr = minimum_filter1d(orr, k, mode="nearest")
+    return np.where(np.isfinite(ol), ol, np.nan), np.where(np.isfinite(orr), orr, np.nan)
