@@ -26,6 +26,7 @@ __all__ = [
     "SensorConfig",
     "OdometerConfig",
     "Posted",
+    "RoadFact",
     "Session",
     "load_session",
     "load_vehicle_config",
@@ -109,6 +110,17 @@ class Posted:
     clearance_m: float
 
 
+@dataclass(frozen=True)
+class RoadFact:
+    """What the survey crew wrote down about the road (``[[road]]``, an
+    extension: docs/CONTRACT-EXTENSIONS.md): from ``from_chainage_m`` on
+    (until the next fact) the road has ``lanes`` lanes of ``lane_width_m``."""
+
+    from_chainage_m: float
+    lanes: int
+    lane_width_m: float
+
+
 @dataclass
 class Session:
     """A loaded session (or vehicle configuration)."""
@@ -122,6 +134,7 @@ class Session:
     sensors: list[SensorConfig]
     posted: list[Posted]
     raw: dict = field(repr=False)
+    road: list[RoadFact] = field(default_factory=list)   # [[road]], sorted by chainage
 
     def by_kind(self, kind: str) -> list[SensorConfig]:
         return [s for s in self.sensors if s.kind == kind]
@@ -344,7 +357,38 @@ def _parse(manifest: Path, folder: Path, doc: dict, *, live: bool) -> Session:
             raise f.fail("clearance_m", f"expected metres (0.5 .. 30), found {clr}")
         posted.append(Posted(f.get("name", str, f"posted {i + 1}"), f.get("chainage_m", float), clr))
     return Session(folder, manifest, sid, top.get("started_utc", "time", ""),
-                   top.get("route", str, ""), top.get("operator", str, ""), sensors, posted, doc)
+                   top.get("route", str, ""), top.get("operator", str, ""), sensors, posted, doc,
+                   _road_facts(manifest, doc))
+
+
+def _road_facts(manifest: Path, doc: dict) -> list[RoadFact]:
+    """The optional ``[[road]]`` tables (docs/CONTRACT-EXTENSIONS.md)."""
+    raw = doc.get("road", [])
+    if not isinstance(raw, list):
+        raise SessionError(f"{manifest}: road must be an array of tables ([[road]])")
+    facts = []
+    for i, t in enumerate(raw):
+        if not isinstance(t, dict):
+            raise SessionError(f"{manifest}: road[{i}] is not a table")
+        f = _Fields(manifest, f"road[{i}]", t)
+        for key in t:
+            if key not in ("from_chainage_m", "lanes", "lane_width_m", "note"):
+                raise f.fail(key, "unknown field (expected from_chainage_m, lanes, lane_width_m, note)")
+        s0 = f.get("from_chainage_m", float, 0.0)
+        if s0 < 0:
+            raise f.fail("from_chainage_m", f"must be 0 or more, found {s0}")
+        n = f.get("lanes", int)
+        if not 1 <= n <= 12:
+            raise f.fail("lanes", f"expected a lane count (1 .. 12), found {n}")
+        w = f.get("lane_width_m", float)
+        if not 2.0 <= w <= 8.0:
+            raise f.fail("lane_width_m", f"expected metres (2 .. 8), found {w}")
+        facts.append(RoadFact(s0, n, w))
+    facts.sort(key=lambda r: r.from_chainage_m)
+    for a, b in zip(facts, facts[1:], strict=False):
+        if a.from_chainage_m == b.from_chainage_m:
+            raise SessionError(f"{manifest}: two [[road]] tables start at {a.from_chainage_m} m")
+    return facts
 
 
 def _read_toml(path: Path) -> dict:
