@@ -137,6 +137,11 @@ DEFAULTS = dict(
     thin_narrow_m=0.3,        # a thin part this narrow across (a hanging pole) comes in rows:
                               # one like it may hang elsewhere across its own lane
     posted_match_m=150.0,
+    # things beside the road (a wall, kerb, guard rail, pier): points this high
+    # above a scan's road profile, farther across than beside_off_m from the
+    # path (not the vehicle itself), present over beside_len_m of the drive
+    beside_h_m=(0.25, 2.0), beside_off_m=1.1, beside_len_m=30.0,
+    min_lane_m=2.5,           # less road than this between a lane's boundaries: no lane
     # a side of the road the profile scanner's mounting cannot see (its blind
     # sector covers it): overhead points this far across on that side still
     # count; the road under them is the wheel tracks' extended
@@ -230,6 +235,20 @@ def _blind_edges(road, v, o_v, o_h):
         lo[r] = a if a > -np.inf else o_v[r] - o_h[r]
         hi[r] = b if b < np.inf else o_v[r] + o_h[r]
     return lo, hi
+
+
+def _beside_road(v, h, coef, usable, h_band, off_m):
+    """Per profile scan, the innermost place on the left (v > 0) and on
+    the right (v < 0) of something standing beside the road: a usable beam
+    ``h_band`` above the scan's road profile (``coef``: quadratic in v),
+    more than ``off_m`` across from the path; NaN where none."""
+    with np.errstate(invalid="ignore"):
+        hr = coef[:, :1] + coef[:, 1:2] * v + coef[:, 2:3] * v * v
+        hov = h - hr
+        ob = usable & np.isfinite(hov) & (hov > h_band[0]) & (hov < h_band[1]) & (np.abs(v) > off_m)
+        left = np.min(np.where(ob & (v > 0), v, np.inf), axis=1)
+        right = np.max(np.where(ob & (v < 0), v, -np.inf), axis=1)
+    return np.where(np.isfinite(left), left, np.nan), np.where(np.isfinite(right), right, np.nan)
 
 
 def _set_flat(arr, flat_idx, value) -> None:
@@ -482,11 +501,15 @@ class Analysis:
     details : list of dict, per structure what the report draws (arrays).
     lanes : dict of arrays, lane boundaries per cross-section: ``chainage_m``
         (n,), ``offsets_m`` (n, L) from the left border, ``n_lanes`` (n,).
+    road_facts : list of dict, per ``[[road]]`` fact of the session how it
+        was applied and whether the data contradict it
+        (:func:`arcs.pipeline.lanes.apply_road_facts`).
     """
 
     structures: list = field(default_factory=list)
     details: list = field(default_factory=Details)
     lanes: dict = field(default_factory=dict)
+    road_facts: list = field(default_factory=list)
 
 
 class _Store:
@@ -885,9 +908,10 @@ class Analyser:
         rowmap = np.full(core.size, -1)
         rowmap[rows] = xs_id
         self.n_xs += rows.size
+        ob_l, ob_r = _beside_road(v, h, fit.coef, P.usable, o["beside_h_m"], o["beside_off_m"])
         self.xs.add(t=t0[rows], sh=o_sh[rows], s=o_s[rows], v_org=o_v[rows], h_org=o_h[rows],
                     left=fit.left[rows], right=fit.right[rows], blind_lo=blind_lo[rows],
-                    blind_hi=blind_hi[rows], scan=P.scan[rows])
+                    blind_hi=blind_hi[rows], scan=P.scan[rows], obst_l=ob_l[rows], obst_r=ob_r[rows])
         cm = core[cand["scan"]]
         self.ln.add(xs=rowmap[cand["scan"][cm]], v=cand["v"][cm], sh=cand["sh"][cm],
                     width=cand["width"][cm])
@@ -1040,7 +1064,7 @@ class Analyser:
         _release_memory()
         an = Analysis()
         xs = {k: self.xs.get(k) for k in ("t", "sh", "s", "v_org", "h_org", "left", "right",
-                                           "blind_lo", "blind_hi")}
+                                           "blind_lo", "blind_hi", "obst_l", "obst_r")}
         n = xs["t"].size
         self.xs_arrays = xs
         if n == 0:
@@ -1053,6 +1077,15 @@ class Analyser:
         lm = _lanes.track_lines(xs["sh"], xs["right"], xs["left"], xs["blind_lo"], xs["blind_hi"],
                                 cand, lane_w_m=o["lane_width_m"], delta_m=o["lane_delta_m"],
                                 unseen=self.unseen_sides or ())
+        # a lane is road: none beyond a wall, a guard rail, a pier beside the road
+        ob_l, ob_r = _lanes.persistent_beside(xs["sh"], xs["obst_l"], xs["obst_r"], o["beside_len_m"])
+        _lanes.drop_walled_lanes(lm, ob_l, ob_r, min_lane_m=o["min_lane_m"])
+        # what the survey crew wrote down about the road wins over what was seen
+        an.road_facts = _lanes.apply_road_facts(lm, xs["s"], list(getattr(self.session, "road", []) or []),
+                                                delta_m=o["lane_delta_m"])
+        for rep in an.road_facts:
+            if rep.get("warning"):
+                log.warning("%s", rep["warning"])
         self.lane_model = lm
         self._trees = {}
         offs = lm.offsets()
@@ -1414,6 +1447,10 @@ class Analyser:
             # wall or a vehicle beside the lane, or a lane boundary metres off
             if le["clearance_m"] < self.o["h_min_m"] + self.o["floor_margin_m"]:
                 le["at_search_floor"] = True
+                le["trusted"] = False
+                why = ("minimum at the floor of the search height: a wall, kerb, pier, guard rail "
+                       "or vehicle beside the lane, or a boundary off, not an underside")
+                le["doubt"] = f"{le['doubt']}; {why}" if le.get("doubt") else why
         if self.unseen_sides:
             # the profile scanner could not see the road on this side: lanes
             # beyond the vehicle's own there were not surveyed
@@ -1589,7 +1626,53 @@ class Analyser:
         r = lm.row(np.array([ov["sh"][i]]))[0]
         if ln < lm.inferred.shape[1] and (lm.inferred[r, ln - 1] or lm.inferred[r, ln]):
             entry["boundary_inferred"] = True
+        self._trust(entry, ln, r)
         return entry, lane_det, seen
+
+    def _trust(self, entry, ln, r) -> None:
+        """Where the lane's boundaries come from, and whether the lane is
+        road between two boundaries the data (or the road facts) fix:
+        ``boundary_left_source`` / ``boundary_right_source`` (``line``,
+        ``road_edge``, ``lane_width``, ``road_facts``), ``trusted`` and,
+        when not, ``doubt`` (why).  at_search_floor is added by _measure."""
+        o = self.o
+        lm = self.lane_model
+        b, src = lm.bounds[r], lm.source[r]
+        if ln >= b.size or not (np.isfinite(b[ln - 1]) and np.isfinite(b[ln])):
+            entry["trusted"] = False
+            entry["doubt"] = "no lane boundaries at the minimum"
+            return
+        sl = _lanes.SOURCE_NAMES.get(int(src[ln - 1]), "unknown")
+        sr = _lanes.SOURCE_NAMES.get(int(src[ln]), "unknown")
+        entry["boundary_left_source"], entry["boundary_right_source"] = sl, sr
+        doubts = []
+        width = float(b[ln - 1] - b[ln])
+        W, dW = o["lane_width_m"], o["lane_delta_m"]
+        facts = bool(getattr(self.session, "road", None))
+        if width < o["min_lane_m"]:
+            doubts.append(f"{width:.2f} m between its boundaries: narrower than a lane")
+        for side, sc in (("left", sl), ("right", sr)):
+            if sc == "road_edge" and width > W + dW:
+                doubts.append(f"its {side} boundary is where the scanned road ends, no painted line "
+                              f"({width:.1f} m wide)")
+        if width > W + dW and "road_edge" not in (sl, sr) and not (sl == sr == "line") and not facts:
+            doubts.append(f"{width:.1f} m wide and not between two painted lines: the lane count "
+                          "there is not fixed")
+        # something standing on the lane: a wall, kerb, pier, guard rail (or a vehicle)
+        for side, ob in (("left", getattr(lm, "obst_left", None)), ("right", getattr(lm, "obst_right", None))):
+            x = ob[r] if ob is not None and r < ob.size else np.nan
+            if np.isfinite(x) and b[ln] + 0.3 < x < b[ln - 1] - 0.3:
+                doubts.append(f"something stands beside the road inside it ({side}, "
+                              f"{float(b[ln - 1] - x):.2f} m from its left boundary): not all road")
+        if self.unseen_sides and not facts:
+            sd = self.unseen_sides
+            if ("right" in sd and b[ln - 1] < 0.0) or ("left" in sd and b[ln] > 0.0):
+                doubts.append("on the side of the road the profile scanner never sees")
+        if doubts:
+            entry["trusted"] = False
+            entry["doubt"] = "; ".join(doubts)
+        else:
+            entry["trusted"] = True
 
     def _lowest_scans(self, ln, ov, groups, i, clr, hr_i) -> tuple[dict, dict]:
         """Per sensor, how many of its scans hit lane ln's lowest part and
@@ -1766,9 +1849,27 @@ class Analyser:
             st["name"] = p.name
             st["posted_clearance_m"] = p.clearance_m
             st["_posted_d"] = d[j]
-            low = min((ln["clearance_m"] for ln in st["lanes"]), default=None)
+            # only lanes whose boundaries and road are trusted: a lane over a
+            # wall reads the search floor, not the structure
+            ok = [ln for ln in st["lanes"] if ln.get("trusted", True)]
+            low = min((ln["clearance_m"] for ln in ok), default=None)
             st["measured_clearance_m"] = low
             st["below_posted"] = bool(low is not None and low < p.clearance_m)
+            bad = [ln for ln in st["lanes"] if not ln.get("trusted", True)]
+            if bad:
+                st["untrusted_lanes"] = [int(ln["lane"]) for ln in bad]
+                lowest_bad = min(bad, key=lambda e: e["clearance_m"])
+                if low is None:
+                    st["measured_clearance_doubt"] = (
+                        "no lane with trusted boundaries and road; the lowest untrusted lane "
+                        f"{lowest_bad['lane']} reads {lowest_bad['clearance_m']:.3f} m "
+                        f"({lowest_bad.get('doubt', '')})")
+                    st["below_posted"] = None
+                elif lowest_bad["clearance_m"] < low:
+                    st["measured_clearance_doubt"] = (
+                        f"untrusted lane {lowest_bad['lane']} reads lower "
+                        f"({lowest_bad['clearance_m']:.3f} m; {lowest_bad.get('doubt', '')}): "
+                        "not the structure's clearance")
         for st in structures:
             st.pop("_posted_d", None)
 
