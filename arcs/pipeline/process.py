@@ -703,11 +703,12 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
             ply.close()
 
     t = _now()
-    structures, details = [], None
+    structures, details, road_facts = [], None, []
     if analyser is not None:
         analysis = analyser.finish()
         structures = list(getattr(analysis, "structures", []) or [])
         details = getattr(analysis, "details", None)
+        road_facts = list(getattr(analysis, "road_facts", []) or [])
     timer.add("clearance", t)
     t = _now()
 
@@ -718,6 +719,8 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     results = {"arcs_version": __version__, "session": session.id,
                "session_dir": str(Path(session.folder).resolve()),
                "distance_m": round(distance, 3), "structures": jsonable(structures)}
+    if road_facts:          # [[road]] of session.toml: applied, contradicted (CONTRACT-EXTENSIONS.md)
+        results["road_facts"] = jsonable(road_facts)
     quality = g["quality"]
     for sid, st in streams.items():
         quality["streams"][sid]["reader_chunks"] = jsonable(st.stats)
