@@ -406,12 +406,15 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
         signs = matched.get(sid, [])
         name = s.get("name") or (signs[0].name if signs else f"{str(s.get('kind', 'structure')).title()} {sid}")
         lanes = sorted(s["lanes"], key=lambda x: int(x["lane"]))
-        vals = [_fnum(ln["clearance_m"]) for ln in lanes]
+        # the structure's clearance from trusted lanes only (results.json
+        # trusted/doubt): a lane over a wall reads the wall, not the underside
+        trusted = [ln for ln in lanes if ln.get("trusted", True) is not False]
+        vals = [_fnum(ln["clearance_m"]) for ln in trusted]
         vals = [v for v in vals if v is not None]
         min_m = min(vals) if vals else None
         signed = rule.signed_m(min_m) if min_m is not None else math.nan
         posted_m = min((p.clearance_m for p in signs), default=None)
-        low_lane = min(lanes, key=lambda x: _fnum(x["clearance_m"]) if _fnum(x["clearance_m"]) is not None
+        low_lane = min(trusted, key=lambda x: _fnum(x["clearance_m"]) if _fnum(x["clearance_m"]) is not None
                        else math.inf, default=None)
         low_sigma = _fnum(low_lane.get("uncertainty_m")) if low_lane is not None else None
         status = "ok"
@@ -438,6 +441,13 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
             cautions.append(f"{name} (structure {sid}): the profile scanner's mounting does not see the road "
                             f"on {where} of the vehicle; lanes beyond the one driven on that side were not "
                             f"surveyed and are not reported")
+        for ln in lanes:
+            if ln.get("trusted") is False:
+                cautions.append(f"{name} (structure {sid}): lane {int(ln['lane'])} is not trusted and is "
+                                f"not the structure's clearance: {ln.get('doubt', 'doubtful lane')}")
+            elif ln.get("boundary_left_source") == "road_facts" or ln.get("boundary_right_source") == "road_facts":
+                cautions.append(f"{name} (structure {sid}): a boundary of lane {int(ln['lane'])} comes from "
+                                f"the road facts of session.toml, not from paint seen")
         floor = [int(ln["lane"]) for ln in lanes if ln.get("at_search_floor") is True]
         if floor:
             cautions.append(f"{name} (structure {sid}): the minimum of lane{'s' if len(floor) > 1 else ''} "
@@ -465,6 +475,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                 "below": posted_m is not None and c is not None and c < posted_m,
                 "lowest": c is not None and c == min_m,
                 "may_be_lower": _fnum((ln.get("may_be_lower") or {}).get("by_m")),
+                "untrusted": ln.get("trusted") is False,
             }
             lane_rows.append(lrow)
         row = {"id": sid, "name": name, "kind": str(s.get("kind", "")),
@@ -529,6 +540,9 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                                 s_row["min_m"] < p.clearance_m else
                                 ("caution" if s_row["min_m"] is not None and
                                  p.clearance_m > s_row["signed_m"] + 1e-9 else "ok")})
+    for rep in res.get("road_facts", []) or []:     # [[road]] of session.toml contradicted by the data
+        if rep.get("warning"):
+            cautions.append(str(rep["warning"]))
     for p in unmatched:
         posted_rows.append({"name": p.name, "chainage": units.dist(p.chainage_m),
                             "posted": units.height(p.clearance_m), "structure": None, "measured": "—",

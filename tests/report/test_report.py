@@ -293,3 +293,25 @@ def test_posted_value_from_results_json(tmp_path):
     top = _alerts(html)
     assert "Below posted clearance (1)" in top
     assert "Harbour tunnel (structure 2): measured 4.537 m is BELOW the posted 4.600 m by 0.063 m" in top
+
+
+def test_an_untrusted_lane_is_no_structure_clearance_and_a_caution(tmp_path):
+    # results.json trusted/doubt: a lane over a wall reads 2.51 m; the report
+    # neither calls the structure below its posted clearance on it nor hides it
+    out = make_output(tmp_path)
+    res = json.loads((out / "results.json").read_text())
+    st = res["structures"][0]
+    low = dict(st["lanes"][-1], lane=len(st["lanes"]) + 1, clearance_m=2.51, trusted=False,
+               at_search_floor=True, doubt="something stands beside the road inside it")
+    st["lanes"].append(low)
+    res["road_facts"] = [{"from_chainage_m": 0.0, "lanes": 3, "lane_width_m": 3.5, "applied_m": 10.0,
+                          "contradicted_m": 10.0, "warning": "road facts from 0 m (3 lanes of 3.5 m) "
+                          "contradicted by the data: 2 lanes seen over 10 m; the facts are used"}]
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    top = _alerts(html).replace("&#39;", "'")
+    assert "2.510 m is BELOW" not in top
+    assert f"lane {low['lane']} is not trusted and is not the structure's clearance: something stands" in top
+    assert "road facts from 0 m (3 lanes of 3.5 m) contradicted by the data" in top
+    assert "not trusted</span>" in html
