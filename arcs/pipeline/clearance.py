@@ -1082,7 +1082,7 @@ class Analyser:
         _lanes.drop_walled_lanes(lm, ob_l, ob_r, min_lane_m=o["min_lane_m"])
         # what the survey crew wrote down about the road wins over what was seen
         an.road_facts = _lanes.apply_road_facts(lm, xs["s"], list(getattr(self.session, "road", []) or []),
-                                                delta_m=o["lane_delta_m"])
+                                                delta_m=o["lane_delta_m"], unseen=self.unseen_sides or ())
         for rep in an.road_facts:
             if rep.get("warning"):
                 log.warning("%s", rep["warning"])
@@ -1664,9 +1664,13 @@ class Analyser:
             if np.isfinite(x) and b[ln] + 0.3 < x < b[ln - 1] - 0.3:
                 doubts.append(f"something stands beside the road inside it ({side}, "
                               f"{float(b[ln - 1] - x):.2f} m from its left boundary): not all road")
-        if self.unseen_sides and not facts:
-            sd = self.unseen_sides
-            if ("right" in sd and b[ln - 1] < 0.0) or ("left" in sd and b[ln] > 0.0):
+        sd = self.unseen_sides or ()
+        if ("right" in sd and b[ln - 1] < 0.0) or ("left" in sd and b[ln] > 0.0):
+            # beyond the lane driven on the side never seen: its road is the
+            # wheel tracks' extended; its place from the road facts (trusted)
+            # or from nothing the data fix
+            entry["road_estimated"] = True
+            if not facts:
                 doubts.append("on the side of the road the profile scanner never sees")
         if doubts:
             entry["trusted"] = False

@@ -1166,7 +1166,7 @@ def _facts_kernel(B, src, n_f, w_f, match_m):
 
 
 def apply_road_facts(lm: LaneModel, s, facts, *, match_m: float = 0.3, delta_m: float = 0.6,
-                     min_len_m: float = 20.0) -> list[dict]:
+                     min_len_m: float = 20.0, unseen: tuple = ()) -> list[dict]:
     """Make the lane model obey what the survey crew wrote down.
 
     ``facts``: :class:`arcs.session.RoadFact` (``[[road]]``), sorted by
@@ -1176,7 +1176,8 @@ def apply_road_facts(lm: LaneModel, s, facts, *, match_m: float = 0.3, delta_m: 
     on the road), placed on the boundaries seen (painted lines first, each
     within ``match_m`` of its place; a boundary seen keeps its own place,
     the others are ``road_facts``).  The facts win; where the data
-    contradict them (another lane count, a lane width more than ``delta_m``
+    contradict them (another lane count: fewer only where both sides of the
+    road are seen (``unseen``), a lane width more than ``delta_m``
     off between two painted lines, a painted line between two places) over
     more than ``min_len_m`` of chainage, the fact's report says so.
 
@@ -1204,7 +1205,9 @@ def apply_road_facts(lm: LaneModel, s, facts, *, match_m: float = 0.3, delta_m: 
         wmax = np.where(w_f > 0, w_f, 1.0)[:, None]
         m_g = np.round(gaps / wmax)
         bad_w = both & np.isfinite(gaps) & ((m_g < 1) | (np.abs(gaps - m_g * wmax) > delta_m * np.maximum(m_g, 1)))
-    contra_count = has & (n_model != n_f) & (n_model > 0)
+    # fewer lanes than the facts are no contradiction where a side of the
+    # road is never seen (the mounting): the lanes there could not be
+    contra_count = has & (n_model > 0) & ((n_model > n_f) | ((n_model < n_f) & (not unseen)))
     contra_width = has & bad_w.any(axis=1)
     G, gsrc, ok = _facts_kernel(np.ascontiguousarray(B), np.ascontiguousarray(src), n_f, w_f, match_m)
     # painted lines the facts have no place for (within the road's span)

@@ -85,3 +85,29 @@ def test_driving_the_lane_next_to_the_unseen_side_surveys_every_lane(tmp_path):
         assert abs(ln["clearance_m"] - r["true_scanned"]) <= 3 * ln["uncertainty_m"]
     assert lanes[2]["boundary_inferred"] is True     # the right border was never seen
     assert lanes[1]["uncertainty_m"] < lanes[2]["uncertainty_m"]   # lane 1's road was scanned
+
+
+def test_road_facts_report_the_lane_on_the_unseen_side(tmp_path):
+    # the crew wrote two lanes of 3.5 m: lane 2, never seen (the blind
+    # sector faces it), is reported from the facts, its road estimated
+    # from the wheel tracks and flagged; without them it is not invented
+    # (test_own_lane_measured_over_the_unseen_road)
+    from arcs.sim.simulate import simulate
+    from tests.pipeline.clearance_eval import compare, run_session
+
+    (tmp_path / "scene.toml").write_text((SCENES / "tilted_profile.toml").read_text())
+    sess = simulate(tmp_path / "scene.toml", tmp_path / "session", seed=2)
+    with open(Path(sess) / "session.toml", "a") as fh:
+        fh.write("\n[[road]]\nfrom_chainage_m = 0.0\nlanes = 2\nlane_width_m = 3.5\n")
+    res, an, analysis = run_session(sess, tmp_path / "out")
+    rows, _ = compare(sess, res, analysis)
+    (st,) = res["structures"]
+    lanes = {ln["lane"]: ln for ln in st["lanes"]}
+    assert sorted(lanes) == [1, 2]
+    ln2 = lanes[2]
+    assert ln2["road_estimated"] is True and ln2["trusted"] is True
+    assert "road_facts" in (ln2["boundary_left_source"], ln2["boundary_right_source"])
+    row = next(r for r in rows if r["lane"] == 2)
+    assert abs(ln2["clearance_m"] - row["true_scanned"]) <= max(3 * ln2["uncertainty_m"], 0.015), (ln2, row)
+    assert ln2["uncertainty_m"] > lanes[1]["uncertainty_m"]
+    assert "warning" not in res["road_facts"][0], res["road_facts"]
