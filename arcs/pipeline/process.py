@@ -67,7 +67,8 @@ OUTPUT_FILES = ("results.json", "clearances.csv", "model.ply", "points.parquet",
 
 CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lane", "clearance_m",
               "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
-              "may_be_lower_by_m")     # the last: an extension (results.json may_be_lower.by_m)
+              "may_be_lower_by_m",     # extensions: results.json may_be_lower.by_m, and the lane's
+              "trusted", "doubt")      # trust (docs/CONTRACT-EXTENSIONS.md)
 
 
 @dataclass
