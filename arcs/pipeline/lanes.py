@@ -44,9 +44,9 @@ from numba import njit
 __all__ = ["line_candidates", "track_lines", "LaneModel", "SOURCE_NAMES"]
 
 # where a lane boundary comes from (LaneModel.source)
-SRC_NONE, SRC_LINE, SRC_EDGE, SRC_WIDTH, SRC_FACTS = 0, 1, 2, 3, 4
+SRC_NONE, SRC_LINE, SRC_EDGE, SRC_WIDTH, SRC_FACTS, SRC_WALL = 0, 1, 2, 3, 4, 5
 SOURCE_NAMES = {SRC_LINE: "line", SRC_EDGE: "road_edge", SRC_WIDTH: "lane_width",
-                SRC_FACTS: "road_facts"}
+                SRC_FACTS: "road_facts", SRC_WALL: "beside_road"}
 
 
 def line_candidates(v, sh, rem, road, *, rvr: float = 0.5, max_width_m: float = 0.35,
@@ -1278,10 +1278,20 @@ def _walled_kernel(B, src, ol, orr, keep_m, min_lane_m):
         if w == w:
             while hi - 1 > lo and B[r, hi] < w + keep_m and B[r, hi - 1] - max(B[r, hi], w) < min_lane_m:
                 hi -= 1
-        if lo == 0 and hi == nb - 1:
-            continue
         if not (B[r, lo] > 0.0 and B[r, hi] < 0.0):
             continue                           # never the lane the vehicle drives in
+        # an outer boundary not painted (the seen road's end, the lane
+        # width) beyond the thing beside the road: the road ends there
+        w = ol[r]
+        if w == w and B[r, lo] > w and src[r, lo] != 1 and w > B[r, lo + 1] + min_lane_m:
+            B[r, lo] = w
+            src[r, lo] = 5
+        w = orr[r]
+        if w == w and B[r, hi] < w and src[r, hi] != 1 and w < B[r, hi - 1] - min_lane_m:
+            B[r, hi] = w
+            src[r, hi] = 5
+        if lo == 0 and hi == nb - 1:
+            continue
         k = hi - lo + 1
         for j in range(L):
             if j < k:
@@ -1307,6 +1317,8 @@ def drop_walled_lanes(lm: LaneModel, obst_l, obst_r, *, keep_m: float = 0.3,
     lane that reaches beyond it (its outer boundary more than ``keep_m``
     past it) and of which less than ``min_lane_m`` lies inside it is
     dropped, with its outer boundary; never the lane the vehicle drives in.
+    An outermost boundary that is no painted line (the seen road's end, the
+    lane width) and lies beyond it moves to it (source ``beside_road``).
 
     Returns (n,) the number of lanes dropped per cross-section.
     """

@@ -245,3 +245,15 @@ def test_lanes_beyond_a_wall_are_dropped_but_never_the_one_driven():
     assert dropped.tolist() == [2, 0, 0]
     assert np.isfinite(lm.bounds[0]).sum() == 3 and lm.bounds[0, 2] == -1.6
     assert np.isfinite(lm.bounds[1]).sum() == 5
+
+
+def test_an_unpainted_outer_boundary_beyond_a_wall_moves_to_it():
+    # the right border inferred at the lane width (-1.9) lies beyond a wall
+    # at -1.6 standing 0.1 m outside the edge line nobody saw: the lane ends
+    # at the wall; a painted line there would stay
+    B = np.array([[5.4, 1.9, -1.9], [5.4, 1.9, -1.9]])
+    lm = L.LaneModel(np.arange(2.0), B.copy(), B.copy(), np.full(2, 9.0), np.full(2, -9.0))
+    lm.source = np.array([[1, 1, L.SRC_WIDTH], [1, 1, L.SRC_LINE]], np.int8)
+    L.drop_walled_lanes(lm, np.full(2, np.nan), np.full(2, -1.6), win=1)
+    assert lm.bounds[0, 2] == -1.6 and L.SOURCE_NAMES[int(lm.source[0, 2])] == "beside_road"
+    assert lm.bounds[1, 2] == -1.9 and lm.source[1, 2] == L.SRC_LINE
