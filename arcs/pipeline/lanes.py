@@ -1215,8 +1215,8 @@ def apply_road_facts(lm: LaneModel, s, facts, *, match_m: float = 0.3, delta_m: 
     if G.shape[1]:
         with np.errstate(invalid="ignore"):
             d = np.abs(B[:, :, None] - G[:, None, :])
-            near = np.nanmin(np.where(np.isfinite(d), d, np.inf), axis=2) <= match_m
-            inside = (B < np.nanmax(G, axis=1)[:, None] - match_m) & (B > np.nanmin(G, axis=1)[:, None] + match_m)
+            near = np.min(np.where(np.isfinite(d), d, np.inf), axis=2) <= match_m
+            inside = (B < _nanmax_rows(G)[:, None] - match_m) & (B > -_nanmax_rows(-G)[:, None] + match_m)
         unexplained = ok & np.any(is_line & inside & ~near, axis=1)
     ds = np.r_[0.0, np.abs(np.diff(s))]
     reports = []
