@@ -1130,6 +1130,13 @@ class Analyser:
             det["summary"] = entry
             an.details.append(det)
         self._posted(an.structures)
+        # a structure where the road facts in force are contradicted by the
+        # data: its lanes are the facts', and the facts may be wrong there
+        facts = list(getattr(self.session, "road", []) or [])
+        for st in an.structures:
+            k = [j for j, f in enumerate(facts) if f.from_chainage_m <= st["start_chainage_m"]]
+            if k and an.road_facts[k[-1]].get("warning"):
+                st["road_facts_doubt"] = an.road_facts[k[-1]]["warning"]
         return an
 
     def _structure_points(self, st, lm):

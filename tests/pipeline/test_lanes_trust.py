@@ -175,6 +175,7 @@ def test_road_facts_win_and_a_contradiction_is_reported():
     an, res = _analyse(clouds, traj, _Facts([RoadFact(0.0, 4, 3.5)]))
     (rep,) = res.road_facts
     assert "contradicted" in rep["warning"] and "3 lanes seen" in rep["warning"]
+    assert res.structures[0]["road_facts_doubt"] == rep["warning"]
     assert np.mean(an.lane_model.n_lanes == 4) > 0.98      # (the first scans: no line drawn yet)
     (st,) = res.structures
     lanes = {ln["lane"]: ln for ln in st["lanes"]}
