@@ -1080,6 +1080,7 @@ class Analyser:
         # a lane is road: none beyond a wall, a guard rail, a pier beside the road
         ob_l, ob_r = _lanes.persistent_beside(xs["sh"], xs["obst_l"], xs["obst_r"], o["beside_len_m"])
         _lanes.drop_walled_lanes(lm, ob_l, ob_r, min_lane_m=o["min_lane_m"])
+        _lanes.clip_to_beside(lm, xs["obst_l"], xs["obst_r"], min_lane_m=o["min_lane_m"])
         # what the survey crew wrote down about the road wins over what was seen
         an.road_facts = _lanes.apply_road_facts(lm, xs["s"], list(getattr(self.session, "road", []) or []),
                                                 delta_m=o["lane_delta_m"], unseen=self.unseen_sides or ())
@@ -1665,12 +1666,20 @@ class Analyser:
         if width > W + dW and "road_edge" not in (sl, sr) and not (sl == sr == "line") and not facts:
             doubts.append(f"{width:.1f} m wide and not between two painted lines: the lane count "
                           "there is not fixed")
-        # something standing on the lane: a wall, kerb, pier, guard rail (or a vehicle)
-        for side, ob in (("left", getattr(lm, "obst_left", None)), ("right", getattr(lm, "obst_right", None))):
-            x = ob[r] if ob is not None and r < ob.size else np.nan
-            if np.isfinite(x) and b[ln] + 0.3 < x < b[ln - 1] - 0.3:
+        # something standing on the lane at its minimum (within 1 m along):
+        # a wall, kerb, pier, guard rail (or a vehicle)
+        sh_r = lm.sh[r]
+        near = np.flatnonzero(np.abs(lm.sh - sh_r) <= 1.0)
+        for side, ob in (("left", getattr(lm, "near_left", None)), ("right", getattr(lm, "near_right", None))):
+            if ob is None or near.size == 0:
+                continue
+            x = ob[near]
+            with np.errstate(invalid="ignore"):
+                inside = np.isfinite(x) & (x > b[ln] + 0.3) & (x < b[ln - 1] - 0.3)
+            if inside.any():
+                xi = float(np.median(x[inside]))
                 doubts.append(f"something stands beside the road inside it ({side}, "
-                              f"{float(b[ln - 1] - x):.2f} m from its left boundary): not all road")
+                              f"{float(b[ln - 1] - xi):.2f} m from its left boundary): not all road")
         sd = self.unseen_sides or ()
         if ("right" in sd and b[ln - 1] < 0.0) or ("left" in sd and b[ln] > 0.0):
             # beyond the lane driven on the side never seen: its road is the

@@ -1352,3 +1352,33 @@ def persistent_beside(sh, obst_l, obst_r, len_m: float = 30.0):
     ol = maximum_filter1d(ol, k, mode="nearest")
     orr = minimum_filter1d(orr, k, mode="nearest")
     return np.where(np.isfinite(ol), ol, np.nan), np.where(np.isfinite(orr), orr, np.nan)
+
+
+def clip_to_beside(lm: LaneModel, obst_l, obst_r, *, min_lane_m: float = 2.5, win: int = 5) -> None:
+    """Outermost boundaries that are no painted line (the seen road's end,
+    the lane width) move to what stands beside the road there when they lie
+    beyond it: a pier, a short wall, seen over a few cross-sections (a
+    running median over ``win``; :func:`drop_walled_lanes` drops lanes only
+    beyond things that stay along the drive, this moves no painted line
+    and leaves every lane ``min_lane_m`` wide at least).  Kept on the model
+    as ``near_left`` / ``near_right``."""
+    ol = rolling_median(np.asarray(obst_l, float), win)
+    orr = rolling_median(np.asarray(obst_r, float), win)
+    lm.near_left, lm.near_right = ol, orr
+    B, src = lm.bounds, lm.source
+    nb = np.sum(np.isfinite(B), axis=1)
+    ok = nb >= 2
+    if not ok.any():
+        return
+    r = np.flatnonzero(ok)
+    last = nb[r] - 1
+    with np.errstate(invalid="ignore"):
+        cl = (np.isfinite(ol[r]) & (B[r, 0] > ol[r]) & (src[r, 0] != SRC_LINE)
+              & (ol[r] > B[r, 1] + min_lane_m) & (ol[r] > 0))
+        cr = (np.isfinite(orr[r]) & (B[r, last] < orr[r]) & (src[r, last] != SRC_LINE)
+              & (orr[r] < B[r, last - 1] - min_lane_m) & (orr[r] < 0))
+    B[r[cl], 0] = ol[r[cl]]
+    src[r[cl], 0] = SRC_WALL
+    B[r[cr], last[cr]] = orr[r[cr]]
+    src[r[cr], last[cr]] = SRC_WALL
+    lm._table = None

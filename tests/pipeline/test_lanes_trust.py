@@ -258,3 +258,20 @@ def test_an_unpainted_outer_boundary_beyond_a_wall_moves_to_it():
     L.drop_walled_lanes(lm, np.full(2, np.nan), np.full(2, -1.6), win=1)
     assert lm.bounds[0, 2] == -1.6 and L.SOURCE_NAMES[int(lm.source[0, 2])] == "beside_road"
     assert lm.bounds[1, 2] == -1.9 and lm.source[1, 2] == L.SRC_LINE
+
+
+def test_a_pier_inside_a_lane_makes_it_untrusted_not_the_clearance():
+    # a pier 3 m long stands in lane 3 under the deck (y = -4.0, x 124..127):
+    # lane 3 reads its face; it says why it is no clearance, and the
+    # structure's clearance and verdict come from lanes 1 and 2
+    sc = Scene(length_m=200, deck=(120.0, 132.0, 4.6), seed=5, **LINES3)
+    clouds, traj, _ = synthetic_survey(sc)
+    _wall(clouds, -4.0, 124.0, 127.0)
+    an, res = _analyse(clouds, traj, fake_session([Posted("Bridge", 126.0, 4.4)]))
+    (st,) = res.structures
+    lanes = {ln["lane"]: ln for ln in st["lanes"]}
+    assert sorted(lanes) == [1, 2, 3]
+    assert lanes[3]["trusted"] is False and "not all road" in lanes[3]["doubt"]
+    assert lanes[1]["trusted"] and lanes[2]["trusted"]
+    assert st["measured_clearance_m"] == min(lanes[1]["clearance_m"], lanes[2]["clearance_m"]) > 4.4
+    assert st["below_posted"] is False
