@@ -1134,10 +1134,17 @@ class Analyser:
         # a structure where the road facts in force are contradicted by the
         # data: its lanes are the facts', and the facts may be wrong there
         facts = list(getattr(self.session, "road", []) or [])
+        contra = getattr(lm, "facts_contradicted", None)
         for st in an.structures:
             k = [j for j, f in enumerate(facts) if f.from_chainage_m <= st["start_chainage_m"]]
-            if k and an.road_facts[k[-1]].get("warning"):
-                st["road_facts_doubt"] = an.road_facts[k[-1]]["warning"]
+            if not k or contra is None:
+                continue
+            here = (xs["s"] >= st["start_chainage_m"] - 1.0) & (xs["s"] <= st["end_chainage_m"] + 1.0)
+            if np.any(contra[here]):
+                f = facts[k[-1]]
+                st["road_facts_doubt"] = (f"the data contradict the road facts ({f.lanes} lanes of "
+                                          f"{f.lane_width_m:g} m) under this structure: its lanes are "
+                                          "the facts', which may be wrong here")
         return an
 
     def _structure_points(self, st, lm):

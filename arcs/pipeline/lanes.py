@@ -1219,6 +1219,7 @@ def apply_road_facts(lm: LaneModel, s, facts, *, match_m: float = 0.3, delta_m: 
             inside = (B < _nanmax_rows(G)[:, None] - match_m) & (B > -_nanmax_rows(-G)[:, None] + match_m)
         unexplained = ok & np.any(is_line & inside & ~near, axis=1)
     ds = np.r_[0.0, np.abs(np.diff(s))]
+    lm.facts_contradicted = contra_count | contra_width | unexplained     # per cross-section
     reports = []
     for j, f in enumerate(facts):
         m = has & (k == j)

@@ -441,6 +441,8 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
             cautions.append(f"{name} (structure {sid}): the profile scanner's mounting does not see the road "
                             f"on {where} of the vehicle; lanes beyond the one driven on that side were not "
                             f"surveyed and are not reported")
+        if s.get("road_facts_doubt"):
+            cautions.append(f"{name} (structure {sid}): {s['road_facts_doubt']}")
         for ln in lanes:
             if ln.get("trusted") is False:
                 cautions.append(f"{name} (structure {sid}): lane {int(ln['lane'])} is not trusted and is "

@@ -161,6 +161,7 @@ def test_road_facts_that_agree_change_nothing_and_warn_nothing():
     an1, res1 = _analyse(clouds, traj, _Facts([RoadFact(0.0, 3, 3.5)]))
     (rep,) = res1.road_facts
     assert "warning" not in rep and rep["applied_m"] > 100
+    assert "road_facts_doubt" not in res1.structures[0]
     a = {ln["lane"]: ln["clearance_m"] for ln in res0.structures[0]["lanes"]}
     b = {ln["lane"]: ln["clearance_m"] for ln in res1.structures[0]["lanes"]}
     assert a == b
@@ -175,7 +176,7 @@ def test_road_facts_win_and_a_contradiction_is_reported():
     an, res = _analyse(clouds, traj, _Facts([RoadFact(0.0, 4, 3.5)]))
     (rep,) = res.road_facts
     assert "contradicted" in rep["warning"] and "3 lanes seen" in rep["warning"]
-    assert res.structures[0]["road_facts_doubt"] == rep["warning"]
+    assert "contradict the road facts (4 lanes" in res.structures[0]["road_facts_doubt"]
     assert np.mean(an.lane_model.n_lanes == 4) > 0.98      # (the first scans: no line drawn yet)
     (st,) = res.structures
     lanes = {ln["lane"]: ln for ln in st["lanes"]}
