@@ -792,7 +792,7 @@ def _longest_run(s, m):
 
 def _support_pieces(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m: float = 0.08,
                     flank_m: tuple = (0.2, 0.5), win_m: float = 15.0, contrast: float = 3.0,
-                    min_in: int = 3, min_hits: int = 6, ext_m: float = 12.0, die_m: float = 40.0,
+                    min_in: int = 5, min_hits: int = 6, ext_m: float = 12.0, die_m: float = 40.0,
                     straddle_m: float = 0.4, straddle_len_m: float = 30.0):
     """The pieces of a drawn line (window of cross-sections from ``w0``,
     path-frame offsets ``vals``) that the candidates support: (hits, w0,
