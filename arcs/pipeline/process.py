@@ -67,7 +67,8 @@ OUTPUT_FILES = ("results.json", "clearances.csv", "model.ply", "points.parquet",
 
 CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lane", "clearance_m",
               "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
-              "may_be_lower_by_m")     # the last: an extension (results.json may_be_lower.by_m)
+              "may_be_lower_by_m",     # extensions: results.json may_be_lower.by_m, and the lane's
+              "trusted", "doubt")      # trust (docs/CONTRACT-EXTENSIONS.md)
 
 
 @dataclass
@@ -706,11 +707,12 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
             ply.close()
 
     t = _now()
-    structures, details = [], None
+    structures, details, road_facts = [], None, []
     if analyser is not None:
         analysis = analyser.finish()
         structures = list(getattr(analysis, "structures", []) or [])
         details = getattr(analysis, "details", None)
+        road_facts = list(getattr(analysis, "road_facts", []) or [])
     timer.add("clearance", t)
     t = _now()
 
@@ -721,6 +723,8 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     results = {"arcs_version": __version__, "session": session.id,
                "session_dir": str(Path(session.folder).resolve()),
                "distance_m": round(distance, 3), "structures": jsonable(structures)}
+    if road_facts:          # [[road]] of session.toml: applied, contradicted (CONTRACT-EXTENSIONS.md)
+        results["road_facts"] = jsonable(road_facts)
     quality = g["quality"]
     for sid, st in streams.items():
         quality["streams"][sid]["reader_chunks"] = jsonable(st.stats)
