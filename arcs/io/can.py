@@ -16,6 +16,7 @@ message at once.  The tests check this against ``cantools.decode_message``.
 from __future__ import annotations
 
 import importlib.resources
+import itertools
 import logging
 import os
 import re
@@ -145,6 +146,16 @@ def _bad_lines(text: bytes, n_lines: int, line_starts: np.ndarray) -> np.ndarray
     return np.flatnonzero(~known)
 
 
+_MAX_SECONDS = 9_000_000_000     # 2255-03-14: the last second whose ns fit an int64 with margin
+
+
+def _bad_field(text: bytes, k: int, line_starts: np.ndarray, name: str, what: str):
+    """Raise a DecodeError naming the line of the k-th frame line."""
+    m = next(itertools.islice(_LINE.finditer(text), k, None), None)
+    line = int(np.searchsorted(line_starts, m.start(), side="right")) if m is not None else 0
+    raise DecodeError(f"{name}: line {line}: {what}")
+
+
 def _hex_bytes(a: np.ndarray, width: int) -> np.ndarray:
     """(n,) bytes array of hex digits -> (n, width // 2) uint8, left-aligned
     (data, padded with 0 at the right); ids are right-aligned by the caller."""
@@ -176,7 +187,19 @@ def parse_candump(text: bytes, *, name: str = "<candump>") -> CanFrames:
     n = len(groups)
     if n:
         secs, us, ifaces, ids, hexd = (np.array(c) for c in zip(*groups, strict=True))
-        t_ns = secs.astype(np.int64) * 1_000_000_000 + us.astype(np.int64) * 1000
+        # seconds since the epoch: at most 10 digits and below _MAX_SECONDS
+        # (the ns time must fit an int64; more digits would wrap silently)
+        long = np.char.str_len(secs) > 10
+        if long.any():
+            _bad_field(text, int(np.argmax(long)), line_starts, name,
+                       f"time stamp of {len(secs[np.argmax(long)])} digits is out of range "
+                       f"(seconds since 1970, at most {_MAX_SECONDS})")
+        sec_i = secs.astype(np.int64)
+        if (sec_i > _MAX_SECONDS).any():
+            _bad_field(text, int(np.argmax(sec_i > _MAX_SECONDS)), line_starts, name,
+                       f"time stamp {int(sec_i.max())} s is out of range "
+                       f"(seconds since 1970, at most {_MAX_SECONDS})")
+        t_ns = sec_i * 1_000_000_000 + us.astype(np.int64) * 1000
         id_len = np.char.str_len(ids)
         extended = id_len == 8
         # Right-align the ids in 8 hex digits, read them as u32 big-endian.
@@ -187,7 +210,17 @@ def parse_candump(text: bytes, *, name: str = "<candump>") -> CanFrames:
         odd = hex_len % 2 == 1
         dlc = (hex_len // 2).astype(np.int64)
         data = _hex_bytes(hexd, 16).copy()
-        iface = ifaces.astype(str)
+        # interface names are read as bytes: a name that is not ASCII is a
+        # corrupt line, named, not a UnicodeDecodeError
+        names = {}
+        for u in np.unique(ifaces):
+            try:
+                names[u] = u.decode("ascii")
+            except UnicodeDecodeError:
+                _bad_field(text, int(np.flatnonzero(ifaces == u)[0]), line_starts, name,
+                           f"interface name {bytes(u)!r} is not ASCII")
+        iface = np.array([names[u] for u in ifaces.tolist()]) if len(names) > 1 else \
+            np.full(n, next(iter(names.values())))
     else:
         t_ns = can_id = dlc = np.zeros(0, np.int64)
         extended = odd = np.zeros(0, bool)

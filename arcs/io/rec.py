@@ -26,6 +26,7 @@ import json
 import logging
 import mmap
 import os
+import re
 import struct
 import zlib
 from collections.abc import Iterator
@@ -103,6 +104,30 @@ class RecStats:
     bad_length_at: int | None = None
     resyncs: int = 0                 # times the record framing was searched for again
     resync_skipped_bytes: int = 0    # file bytes skipped by those searches
+    # host times out of order (contract 1.1: a monotonic clock): good records
+    # stamped before the latest one seen, and records stamped exactly as the
+    # one before (the same recv() written twice); first file offset of each
+    time_back_records: int = 0
+    time_back_at: int | None = None
+    time_back_max_s: float = 0.0
+    time_repeat_records: int = 0
+    time_repeat_at: int | None = None
+
+    def time_order_problem(self, path) -> str | None:
+        """A sentence naming what is wrong with this stream's host times
+        when too many records are out of order to be a glitch (more than
+        1 % of the records and more than 2 of them), else None.  One odd
+        stamp (a clock glitch, a host time of 0) is not a problem."""
+        n = max(1, self.records)
+        lim = max(2, n // 100)
+        if self.time_back_records > lim:
+            return (f"{path}: host times go backwards in {self.time_back_records} of {n} records "
+                    f"(first at offset {self.time_back_at}, by up to {self.time_back_max_s:.3f} s): "
+                    "the recording clock was set back or records are out of order")
+        if self.time_repeat_records > lim:
+            return (f"{path}: {self.time_repeat_records} of {n} records repeat the host time of the "
+                    f"record before (first at offset {self.time_repeat_at}): records written twice?")
+        return None
 
 
 # -- reading ---------------------------------------------------------------
@@ -118,6 +143,9 @@ class RecStats:
 
 _BLOCK_BYTES = 8 << 20          # default read window of the file
 _NO_LIMIT = 1 << 62
+_NO_TIME = -(1 << 63)
+_HEADER_DEPTH = 32              # nesting of the JSON header's arrays/objects
+_HEADER_DIGITS = 40             # digits of an integer in the JSON header
 
 # how _walk_nb stopped
 _EOF = 0      # at the end of the file
@@ -268,6 +296,37 @@ def _views(buf, rel, lens) -> list:
             gc.enable()
 
 
+def _parse_header(raw: bytes, path) -> dict:
+    """The JSON header, bounded: at most _HEADER_DEPTH levels of nesting and
+    _HEADER_DIGITS digits per integer (a corrupt header must not take the
+    reader into deep recursion or huge integers)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise RecError(f"{path}: corrupt JSON header at offset {12 + err.start}: not UTF-8") from None
+    # nesting outside strings: brackets after the strings are blanked
+    bare = np.frombuffer(_JSON_STRING.sub('""', text).encode("utf-8"), np.uint8)
+    depth = np.cumsum((bare == 0x5B).astype(np.int64) + (bare == 0x7B) - (bare == 0x5D) - (bare == 0x7D))
+    if depth.size and depth.max() > _HEADER_DEPTH:
+        raise RecError(f"{path}: corrupt JSON header at offset 12: nested deeper than "
+                       f"{_HEADER_DEPTH} levels")
+
+    def parse_int(s):
+        if len(s.lstrip("-")) > _HEADER_DIGITS:
+            raise ValueError(f"an integer of {len(s)} digits")
+        return int(s)
+
+    try:
+        return json.loads(text, parse_int=parse_int)
+    except json.JSONDecodeError as err:
+        raise RecError(f"{path}: corrupt JSON header at offset {12 + err.pos}: {err.msg}") from None
+    except (ValueError, RecursionError) as err:
+        raise RecError(f"{path}: corrupt JSON header at offset 12: {err}") from None
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+
+
 class RecReader:
     """Read a ``.rec`` file.
 
@@ -326,6 +385,7 @@ class RecReader:
         self._memo = crc_memo if crc_memo is not None and \
             (crc_memo.size, crc_memo.mtime_ns) == self._ident else None
         self._walked_to = self.data_offset     # records before this offset have been checked
+        self._order_to, self._order_last, self._order_max = 0, _NO_TIME, _NO_TIME
         # file offset of the payload of each record of the last read_block
         self.block_payload_offsets = np.zeros(0, np.int64)
         self._rewind()
@@ -349,16 +409,14 @@ class RecReader:
         raw = self._f.read(hlen)
         if len(raw) < hlen:
             raise RecError(f"{self.path}: corrupt header (got {len(raw)} of {hlen} bytes)")
-        try:
-            header = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise RecError(f"{self.path}: corrupt JSON header at offset 12: {err}") from None
+        header = _parse_header(raw, self.path)
         if not isinstance(header, dict):
             raise RecError(f"{self.path}: corrupt header: JSON is not an object")
         for key in ("sensor", "kind"):
             if not isinstance(header.get(key), str):
                 raise RecError(f"{self.path}: header has no string field {key!r}")
         return header
+
 
     # -- the walk ------------------------------------------------------------
     def _rewind(self) -> None:
@@ -505,10 +563,40 @@ class RecReader:
         after_gap[1:] = bad[:-1]
         self._gap = bool(bad[-1])
         if good.any():
+            self._time_order(ts[good], offs[good])
             self._last_t = int(ts[good][-1])
         st.records += int(good.sum())
         st.payload_bytes += int(lens[good].sum())
         return _Run(views, lens, ts, offs, good, after_gap, buf, rel)
+
+    def _time_order(self, ts, offs) -> None:
+        """Count the good records whose host time is before the latest one
+        seen, or equal to the one before (RecStats.time_*)."""
+        st = self.stats
+        if offs[-1] < self._order_to:
+            return                        # a second pass over records already counted
+        new = offs >= self._order_to
+        ts, offs = ts[new], offs[new]
+        if not ts.size:
+            return
+        prev = np.concatenate(([self._order_last], ts[:-1]))
+        hi = np.maximum.accumulate(np.concatenate(([self._order_max], ts)))[:-1]
+        back = ts < hi
+        rep = (ts == prev) & ~back
+        if self._order_last == _NO_TIME:
+            rep[0] = back[0] = False
+        if back.any():
+            if st.time_back_at is None:
+                st.time_back_at = int(offs[back][0])
+            st.time_back_records += int(back.sum())
+            st.time_back_max_s = max(st.time_back_max_s, float((hi[back] - ts[back]).max()) * 1e-9)
+        if rep.any():
+            if st.time_repeat_at is None:
+                st.time_repeat_at = int(offs[rep][0])
+            st.time_repeat_records += int(rep.sum())
+        self._order_last = int(ts[-1])
+        self._order_max = max(self._order_max, int(ts.max()))
+        self._order_to = int(offs[-1]) + 1
 
     def _handle_stop(self) -> None:
         status, off, n, t_hdr = self._stop

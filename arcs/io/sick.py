@@ -663,6 +663,9 @@ class ScanIndex:
     # where each scan's telegram is in the file and whether it holds an
     # echo (ScanMap): iter_sick(skip_empty=True, index=) then reads only those
     scan_map: object = None
+    # what the .rec reader met (arcs.io.rec.RecStats: CRC failures, host
+    # times out of order)
+    rec_stats: object = None
 
     def __len__(self) -> int:
         return int(self.scan.shape[0])
@@ -1280,6 +1283,7 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
             out = emit(*blk, final=True)
         if memo_out is not None:
             memo_out.append(rd.crc_memo())
+            memo_out.append(rd.stats)
         if smap is not None:
             map_out.append(smap.finish(rd._ident))
         if out is not None:
@@ -1439,4 +1443,4 @@ def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int 
            for k in ("scan", "host_time_ns", "device_time_us", "transmit_time_us",
                      "telegram_counter", "scan_counter", "scan_freq_hz", "n_beams")}
     return ScanIndex(parts[0].sensor, stats=st, crc_memo=memo[0] if memo else None,
-                     scan_map=smap[0] if smap else None, **cat)
+                     scan_map=smap[0] if smap else None, rec_stats=memo[1] if memo else None, **cat)

@@ -486,6 +486,7 @@ class XsensStats:
     skipped_ids: Counter = field(default_factory=Counter)
     sample_time_wraps: int = 0
     truncated_tail_bytes: int = 0
+    time_order: str | None = None   # what is wrong with the records' host times (RecStats)
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -695,7 +696,8 @@ def read_xsens(path: str | os.PathLike) -> ImuData:
     if kind != "xsens-mtdata2":
         raise DecodeError(f"{path}: stream kind is {kind!r}, not 'xsens-mtdata2'")
     st = XsensStats(records=rst.records, bytes=rst.payload_bytes, crc_failures=rst.crc_failures,
-                    gaps=int(gaps.size), truncated_tail_bytes=rst.truncated_tail_bytes)
+                    gaps=int(gaps.size), truncated_tail_bytes=rst.truncated_tail_bytes,
+                    time_order=rst.time_order_problem(path))
     imu = decode_stream(data, ends, t_ns, gaps, sensor=str(header.get("sensor", "")), stats=st)
     if st.checksum_failures or st.malformed or st.crc_failures:
         log.warning("%s: %d checksum failures, %d malformed MTData2, %d CRC-skipped records",

@@ -62,7 +62,7 @@ class RefReader:
     def __iter__(self):
         f, st = self._f, self.stats
         f.seek(self.data_offset)
-        gap, last_t = False, None
+        gap, last_t, t_max = False, None, None
         while True:
             off = f.tell()
             head = f.read(16)
@@ -98,6 +98,16 @@ class RefReader:
                 continue
             st.records += 1
             st.payload_bytes += n
+            if last_t is not None:
+                # host times out of order: before the latest, or the same as the one before
+                if t_ns < t_max:
+                    st.time_back_records += 1
+                    st.time_back_at = off if st.time_back_at is None else st.time_back_at
+                    st.time_back_max_s = max(st.time_back_max_s, (t_max - t_ns) * 1e-9)
+                elif t_ns == last_t:
+                    st.time_repeat_records += 1
+                    st.time_repeat_at = off if st.time_repeat_at is None else st.time_repeat_at
+            t_max = t_ns if last_t is None else max(t_max, t_ns)
             last_t = t_ns
             yield (t_ns, payload, off, gap)
             gap = False
