@@ -98,6 +98,9 @@ def _sick(path: Path) -> dict:
         scan_freq_hz=sorted({float(f) for f in np.unique(ix.scan_freq_hz)}),
         beams=sorted({int(b) for b in np.unique(ix.n_beams)}),
     )
+    rst = getattr(ix, "rec_stats", None)
+    res["_problems"] = [p for p in (rst.time_order_problem(path) if rst is not None else None,) if p]
+    res["_t_ns"] = ix.host_time_ns
     return res
 
 
@@ -125,6 +128,8 @@ def _xsens(path: Path) -> dict:
         fields=[k for k in ("euler_deg", "quat", "acc", "gyr")
                 if getattr(imu, k) is not None and not np.all(np.isnan(getattr(imu, k)))],
     )
+    res["_problems"] = [st.time_order] if st.time_order else []
+    res["_t_ns"] = imu.host_time_ns
     return res
 
 
@@ -143,14 +148,28 @@ def _can(session: Session, sensor: SensorConfig) -> dict:
         pressure_frames=int(odo.pressure_t_ns.size),
         skipped={f"{k:#x}": int(v) for k, v in sorted(st.unused_ids.items())},
     )
+    from arcs.pipeline.coverage import time_order_problem
+
+    res["_problems"] = [p for p in (time_order_problem(session.path(sensor), odo.t_ns, "pulse frames"),) if p]
+    res["_t_ns"] = odo.t_ns
     return res
 
 
 def inspect_stream(session: Session, sensor: SensorConfig) -> dict:
     """Health summary of one stream of a session (see module docstring)."""
     path = session.path(sensor)
+    if not path.is_file():
+        raise ArcsError(f"{path}: no such file")
     base = {"id": sensor.id, "kind": sensor.kind, "file": sensor.file,
             "bytes": os.path.getsize(path)}
+    if path.suffix.lower() == ".rec":
+        from arcs.io.rec import RecReader
+
+        with RecReader(path) as rd:
+            kind = rd.header.get("kind")
+        if kind != sensor.kind:
+            raise ArcsError(f"{path}: the file's header says kind {kind!r}, but session.toml "
+                            f"declares sensor {sensor.id!r} as {sensor.kind!r}")
     if sensor.kind == "sick-lmdscandata":
         base["role"] = sensor.role
         base.update(_sick(path))
@@ -169,17 +188,41 @@ def inspect_session(folder: str | os.PathLike) -> dict:
     Raises :class:`~arcs.errors.SessionError` for a missing folder or an
     invalid manifest.
     """
+    from arcs.pipeline.coverage import assess, stream_times
+
     s = load_session(folder)
-    streams = []
+    streams, covs = [], []
     for sensor in s.sensors:
         try:
-            streams.append(inspect_stream(s, sensor))
+            st = inspect_stream(s, sensor)
         except ArcsError as err:
             streams.append({"id": sensor.id, "kind": sensor.kind, "file": sensor.file,
                             "error": str(err)})
+            continue
+        st["problems"] = st.pop("_problems", [])
+        st["time_order"] = bool(st["problems"])
+        t_ns = st.pop("_t_ns")
+        covs.append((st, stream_times(sensor.id, s.path(sensor), sensor.kind,
+                                      np.asarray(t_ns, np.int64) * 1e-9, st["unit"])))
+        streams.append(st)
+    # every declared stream delivers data over the drive (as arcs process
+    # requires it): 0 usable samples and material gaps are problems
+    summary = assess([c for _, c in covs], [c.sensor for _, c in covs], allow_partial=True)
+    for st, c in covs:
+        if not c.usable:
+            st["problems"].insert(0, f"{c.samples} usable {c.unit}")
+            st["unusable"] = True
+        elif c.material:
+            big = sorted(sorted(c.missing, key=lambda ab: ab[0] - ab[1])[:3])
+            st["problems"].append(
+                f"covers {c.drive_s - c.missing_s:.1f} s of the {c.drive_s:.1f} s drive: "
+                f"{c.missing_s:.1f} s missing ("
+                + ", ".join(f"{a - summary['t_start']:.1f}-{b - summary['t_start']:.1f} s" for a, b in big)
+                + " after the start)")
+            st["partial"] = True
     return {"session": {"id": s.id, "folder": str(s.folder), "route": s.route,
                         "started_utc": s.started_utc, "sensors": len(s.sensors)},
-            "streams": streams}
+            "drive_s": summary["drive_s"], "streams": streams}
 
 
 def _num(v, fmt="{:.3f}") -> str:
@@ -223,6 +266,8 @@ def format_report(rep: dict) -> str:
             "short_frames", "counter_back_steps", "time_back_steps", "pressure_frames") and v}
         if extra:
             lines.append("  problems    " + ", ".join(f"{k} {v}" for k, v in extra.items()))
+        for p in st.get("problems", []):
+            lines.append(f"  PROBLEM     {p}")
         if st.get("malformed_line_numbers"):
             lines.append("  bad lines   " + ", ".join(map(str, st["malformed_line_numbers"])))
         for key, label in (("scan_freq_hz", "scan freq"), ("beams", "beams"),
@@ -250,3 +295,9 @@ def inspect_cmd(session: Path, as_json: bool) -> None:
     bad = [s for s in rep["streams"] if "error" in s]
     if bad:
         raise ArcsError(f"{len(bad)} stream(s) could not be read; first: {bad[0]['error']}")
+    # a stream arcs process cannot use: exit 2 (coverage gaps are listed as
+    # problems; arcs process refuses them unless --allow-partial)
+    bad = [s for s in rep["streams"] if s.get("unusable") or s.get("time_order")]
+    if bad:
+        raise ArcsError(f"{len(bad)} stream(s) unusable; first: {session / bad[0]['file']}: "
+                        f"{bad[0]['problems'][0]}")

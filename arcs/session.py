@@ -378,3 +378,22 @@ def load_vehicle_config(path: str | os.PathLike) -> Session:
     """Load a ``vehicle.toml`` (contract section 3): sensors have ``source``."""
     path = Path(path)
     return _parse(path, path.parent, _read_toml(path), live=True)
+
+
+def check_stream_kinds(session: Session) -> None:
+    """Raise a SessionError when a ``.rec`` file's header says another kind
+    of stream than its ``[[sensor]]`` table (the IMU's stream saved under
+    the scanner's name would otherwise be read as a scanner)."""
+    from arcs.io.rec import RecReader
+
+    for s in session.sensors:
+        if s.file is None or Path(s.file).suffix.lower() != ".rec":
+            continue
+        path = session.path(s)
+        if not path.is_file():
+            continue                    # the reader names a missing file
+        with RecReader(path) as rd:
+            kind = rd.header.get("kind")
+        if kind != s.kind:
+            raise SessionError(f"{path}: the file's header says kind {kind!r}, but session.toml "
+                               f"declares sensor {s.id!r} as {s.kind!r}")

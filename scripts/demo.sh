@@ -28,6 +28,10 @@ from pathlib import Path
 out = Path(sys.argv[1])
 res = json.loads((out / "results.json").read_text())
 print(f"session {res['session']}   distance {res['distance_m']:.1f} m")
+for m in res.get("missing", []):
+    what = "no usable data" if m.get("whole_drive") else \
+        f"{m['duration_s']:.1f} s without data, chainage {m['from_chainage_m']:.1f} to {m['to_chainage_m']:.1f} m"
+    print(f"PARTIAL: {m['sensor']} ({m['file']}): {what}")
 rows = [(s, l) for s in res.get("structures", []) for l in s.get("lanes", [])]
 if not rows:
     print("no structures found")
@@ -37,7 +41,8 @@ else:
     for s, l in rows:
         print(f"{s['id']:>3} {s['kind']:<9} {s['start_chainage_m']:>8.2f} {s['end_chainage_m']:>8.2f} "
               f"{l['lane']:>4} {l['clearance_m']:>8.3f} {l['uncertainty_m']:>7.3f} {l['chainage_m']:>8.2f} "
-              f"{l['from_start_m']:>8.2f} {l['offset_from_left_border_m']:>7.2f}  {l['sensor']}")
+              f"{l['from_start_m']:>8.2f} {l['offset_from_left_border_m']:>7.2f}  {l['sensor']}"
+              + (f"  WITHOUT {','.join(l['without'])}" if l.get("without") else ""))
     for s, l in rows:
         m = l.get("may_be_lower")
         if m:

@@ -25,10 +25,17 @@ _ENV_ERRNOS = {_errno.ENOSPC, _errno.EDQUOT, _errno.EROFS, _errno.EACCES, _errno
 @click.option("--model-spacing", type=float, default=0.5, show_default=True,
               help="model.ply: one scan per scanner every this many metres (0.2 m under structures).")
 @click.option("--force", is_flag=True, help="Overwrite results already in --out.")
+@click.option("--allow-missing", "allow_missing", multiple=True, metavar="SENSOR",
+              help="Go on when sensor SENSOR (its id in session.toml) delivers no data or only "
+                   "part of the drive; the outputs then say so and mark every clearance "
+                   "computed without it.  Repeatable.")
+@click.option("--allow-partial", is_flag=True,
+              help="Go on when a stream covers materially less of the drive than the others "
+                   "(cut short, long gaps); the missing stretches are marked in the outputs.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.pass_context
 def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_mixed_filter,
-                model_spacing, force, quiet):
+                model_spacing, force, allow_missing, allow_partial, quiet):
     """Process a recorded SESSION folder into clearances, a 3D model and a report."""
     from arcs.errors import ArcsError
     from arcs.pipeline.memory import tune_for_streaming
@@ -41,7 +48,8 @@ def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_
     opts = ProcessOptions(points=points, pdf=not no_pdf and not no_report, report=not no_report,
                           chunk_seconds=chunk_seconds, mixed_filter=not no_mixed_filter,
                           quiet=quiet, force=force, model_spacing_m=model_spacing,
-                          model_spacing_overhead_m=min(0.2, model_spacing))
+                          model_spacing_overhead_m=min(0.2, model_spacing),
+                          allow_missing=tuple(allow_missing), allow_partial=allow_partial)
     try:
         res = process_session(session, out, opts)
     except OSError as err:
@@ -57,3 +65,9 @@ def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_
         n = len(res.results["structures"])
         click.echo(f"{res.results['session']}: {res.results['distance_m']:.1f} m, {n} structure(s), "
                    f"{res.timings.get('total', 0):.1f} s -> {res.out_dir}", err=True)
+    if res.results.get("partial"):
+        # loud, and last: the results are not those of a complete session
+        miss = sorted({m["sensor"] for m in res.results.get("missing", [])})
+        click.echo(f"arcs: warning: PARTIAL results: data missing from {', '.join(miss)} "
+                   "(results.json 'missing'; clearances computed without them are marked 'without')",
+                   err=True)

@@ -43,6 +43,7 @@ import numpy as np
 
 from arcs.errors import ArcsError, SessionError
 from arcs.pipeline import clock as _clock
+from arcs.pipeline import coverage as _cov
 from arcs.pipeline.georef import beam_angles, georeference, rows_with_echo, sensor_origins
 from arcs.pipeline.odometry import compute_odometry, yaw_rate_from_gyro, yaw_rate_from_quat
 from arcs.pipeline.quality import jsonable, stream_health, vibration
@@ -67,7 +68,8 @@ OUTPUT_FILES = ("results.json", "clearances.csv", "model.ply", "points.parquet",
 
 CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lane", "clearance_m",
               "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
-              "may_be_lower_by_m")     # the last: an extension (results.json may_be_lower.by_m)
+              "may_be_lower_by_m",     # an extension (results.json may_be_lower.by_m)
+              "without")               # an extension: sensors missing there (results.json lanes[].without)
 
 
 @dataclass
@@ -88,6 +90,8 @@ class ProcessOptions:
     model_spacing_overhead_m: float = 0.2   # ... and this dense where a scan sees a structure
     skip_empty_scans: bool = True       # scans without an echo are not decoded, filtered or
                                         # georeferenced (same results; False for tests)
+    allow_missing: tuple = ()           # sensor ids that may deliver nothing or part of the drive
+    allow_partial: bool = False         # any stream may cover materially less of the drive
     extra: dict = field(default_factory=dict)   # passed through to the hooks
 
     def hook_options(self) -> dict:
@@ -380,7 +384,9 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     """Clock fits, attitude, odometry and trajectory from the small streams."""
     from arcs.io.can import read_odometer
     from arcs.io.xsens import read_xsens
+    from arcs.session import check_stream_kinds
 
+    check_stream_kinds(session)
     scanners = session.by_kind("sick-lmdscandata")
     imus = session.by_kind("xsens-mtdata2")
     odos = session.by_kind("can-wheel-pulses")
@@ -403,27 +409,41 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
         if len(part):
             pitch_parts.append(_pitch_chunk(part, prof))
 
+    covs = []
     for sc in scanners:
         hook = pitch_hook if pitch_read and sc.id == prof.id else None
         idx = _scan_index(session.path(sc), sc.id, on_chunk=hook, chunk_scans=opts.reader_chunk_scans)
+        rst = getattr(idx, "rec_stats", None)
+        problem = rst.time_order_problem(session.path(sc)) if rst is not None else None
+        if problem:
+            raise SessionError(problem)
         if len(idx) < 2:
             log.warning("%s: %d scans decoded; scanner left out", session.path(sc), len(idx))
             quality["streams"][sc.id] = stream_health(sc.kind, np.zeros(0), idx.stats)
+            covs.append(_cov.stream_times(sc.id, session.path(sc), sc.kind, np.zeros(0), "scans",
+                                          _scanner_detail(idx)))
             continue
         fit = _clock.fit_sick_clock(idx.device_time_us, idx.transmit_time_us, idx.host_time_ns, sc.id)
         index[sc.id], fits[sc.id] = idx, fit
         t_scan[sc.id] = fit.to_host(_clock.unwrap_counter(idx.device_time_us) * 1e-6) - _latency_s(session, sc)
+        covs.append(_cov.stream_times(sc.id, session.path(sc), sc.kind, t_scan[sc.id], "scans"))
         quality["streams"][sc.id] = stream_health(sc.kind, t_scan[sc.id], idx.stats)
         quality["clock"][sc.id] = fit.summary()
     if not index:
+        _cov.assess(covs, (), opts.allow_partial)        # names the first unusable file
         raise SessionError(f"{session.manifest}: no scanner stream holds scans")
     timer.add("index", t)
 
     t = _now()
     imu_cfg = imus[0]
     imu = read_xsens(session.path(imu_cfg))
+    if getattr(imu.stats, "time_order", None):
+        raise SessionError(imu.stats.time_order)
     if len(imu) < 2:
-        raise SessionError(f"{session.path(imu_cfg)}: fewer than 2 IMU samples")
+        st = imu.stats
+        raise SessionError(f"{session.path(imu_cfg)}: {len(imu)} usable IMU samples ({st.records} records, "
+                           f"{st.crc_failures} failed their CRC, {st.checksum_failures} messages failed "
+                           "their checksum); the trajectory cannot be computed without the IMU")
     stf = np.asarray(imu.sample_time_fine)
     if np.all(stf >= 0):
         ifit = _clock.fit_imu_clock(stf, imu.host_time_ns, imu_cfg.id)
@@ -434,6 +454,7 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
                     session.path(imu_cfg))
         t_imu = _clock._ns_to_s(imu.host_time_ns) - _latency_s(session, imu_cfg)
     quality["streams"][imu_cfg.id] = stream_health(imu_cfg.kind, t_imu, getattr(imu, "stats", None))
+    covs.append(_cov.stream_times(imu_cfg.id, session.path(imu_cfg), imu_cfg.kind, t_imu, "samples"))
     has_euler = imu.euler_deg is not None and np.isfinite(imu.euler_deg).any()
     if not has_euler and imu.quat is None:
         raise SessionError(f"{session.path(imu_cfg)}: no orientation (EulerAngles or Quaternion) in the IMU stream")
@@ -450,10 +471,18 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     t = _now()
     odo_cfg = odos[0]
     od = read_odometer(session, odo_cfg)
+    problem = _cov.time_order_problem(session.path(odo_cfg), od.t_ns, "pulse frames")
+    if problem:
+        raise SessionError(problem)
     t_can = _clock._ns_to_s(od.t_ns) - _latency_s(session, odo_cfg)
     quality["streams"][odo_cfg.id] = stream_health(odo_cfg.kind, t_can, getattr(od, "stats", None))
     if t_can.size < 2:
-        raise SessionError(f"{session.path(odo_cfg)}: fewer than 2 odometer samples")
+        raise SessionError(f"{session.path(odo_cfg)}: {t_can.size} usable pulse frames; the trajectory "
+                           "cannot be computed without the odometer")
+    covs.append(_cov.stream_times(odo_cfg.id, session.path(odo_cfg), odo_cfg.kind, t_can, "pulse frames"))
+    # every declared stream delivers data over the drive, or the user said
+    # to go on without it (issue 23)
+    quality["sensor_coverage"] = _cov.assess(covs, opts.allow_missing, opts.allow_partial)
     order = np.flatnonzero(np.concatenate([[True], np.diff(t_can) > 0]))
     p_t = None if od.pressure_kpa is None else _clock._ns_to_s(od.pressure_t_ns) - _latency_s(session, odo_cfg)
     if imu.gyr is not None and np.isfinite(imu.gyr[att.index]).any():
@@ -499,7 +528,27 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     quality["coverage"] = cover
     timer.add("trajectory", t)
     return dict(scanners=[s for s in scanners if s.id in index], index=index, t_scan=t_scan,
-                fits=fits, traj=traj, poses=poses, odo=odo, att=att, prof_id=prof_id, quality=quality)
+                fits=fits, traj=traj, poses=poses, odo=odo, att=att, prof_id=prof_id, quality=quality,
+                covs=covs)
+
+
+def _scanner_detail(idx) -> str:
+    """What the reader met in a scanner file that gave no usable scan."""
+    rst, st = getattr(idx, "rec_stats", None), idx.stats
+    if rst is not None and rst.records == 0 and not rst.crc_failures:
+        return "the file holds no records" + (" after its header" if not rst.bad_length_at else
+                                              f": invalid record length at offset {rst.bad_length_at}")
+    parts = []
+    if rst is not None:
+        parts.append(f"{rst.records} records")
+        if rst.crc_failures:
+            parts.append(f"{rst.crc_failures} failed their CRC")
+    parts.append(f"{st.telegrams} telegrams")
+    if st.checksum_failures:
+        parts.append(f"{st.checksum_failures} failed their checksum")
+    if st.malformed:
+        parts.append(f"{st.malformed} malformed")
+    return ", ".join(parts)
 
 
 def _model_keep(chain, spacing):
@@ -718,6 +767,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     results = {"arcs_version": __version__, "session": session.id,
                "session_dir": str(Path(session.folder).resolve()),
                "distance_m": round(distance, 3), "structures": jsonable(structures)}
+    _cov.mark_results(results, g["covs"], poses.chainage)
     quality = g["quality"]
     for sid, st in streams.items():
         quality["streams"][sid]["reader_chunks"] = jsonable(st.stats)
@@ -845,6 +895,7 @@ def _write_csv(path: Path, structures) -> None:
                        "end_chainage_m": s.get("end_chainage_m")}
                 row.update(lane)
                 row["may_be_lower_by_m"] = (lane.get("may_be_lower") or {}).get("by_m", "")
+                row["without"] = ";".join(lane.get("without") or ())
                 w.writerow(row)
 
 

@@ -292,6 +292,29 @@ def quality_alerts(q) -> list[str]:
     return alerts
 
 
+def missing_lines(res, units) -> list[str]:
+    """The report's first box: which sensor or stretch is missing and which
+    clearances were computed without it (results.json ``missing``,
+    ``without``; issue 23)."""
+    if not isinstance(res, dict) or not res.get("partial"):
+        return []
+    out = []
+    for m in res.get("missing") or []:
+        if not isinstance(m, dict):
+            continue
+        what = (f"{m.get('sensor')} ({m.get('file')}): no usable data over the whole drive"
+                if m.get("whole_drive") else
+                f"{m.get('sensor')} ({m.get('file')}): no data for {_fmt_value(_fnum(m.get('duration_s')))} s, "
+                f"chainage {units.dist(_fnum(m.get('from_chainage_m')))} to "
+                f"{units.dist(_fnum(m.get('to_chainage_m')))}")
+        out.append(what)
+    hit = [f"structure {s.get('id')} (without {', '.join(map(str, s.get('without')))})"
+           for s in res.get("structures") or [] if isinstance(s, dict) and s.get("without")]
+    out.append("clearances computed without a sensor: " + "; ".join(hit) if hit else
+               "no detected structure lies in a missing stretch; structures there may be undetected")
+    return out
+
+
 def _when(s: str) -> str:
     if not s:
         return ""
@@ -563,6 +586,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
         "rule_desc": rule.describe(), "rule_name": rule.name, "units": units.name,
         "structures": rows, "sections": sections, "posted_rows": posted_rows,
         "alerts": alerts, "cautions": cautions, "notes": list(survey.warnings),
+        "missing": missing_lines(res, units),
         "quality_alerts": quality_alerts(quality),
         "quality": quality_tables(quality) if quality is not None else [],
         "qsum": quality_summary(quality),
