@@ -213,7 +213,8 @@ def inspect_session(folder: str | os.PathLike) -> dict:
             st["problems"].insert(0, f"{c.samples} usable {c.unit}")
             st["unusable"] = True
         elif c.material:
-            big = sorted(sorted(c.missing, key=lambda ab: ab[0] - ab[1])[:3])
+            big = sorted(sorted([m for m in c.missing if m[1] - m[0] >= 0.05],
+                                key=lambda ab: ab[0] - ab[1])[:3])
             st["problems"].append(
                 f"covers {c.drive_s - c.missing_s:.1f} s of the {c.drive_s:.1f} s drive: "
                 f"{c.missing_s:.1f} s missing ("

@@ -1208,7 +1208,7 @@ class Analyser:
         with np.errstate(invalid="ignore"):
             dl = ah[:, 0] - (ah[:, 1] + slope_w * (anchors[:, 0] - anchors[:, 1]))
             dr = ah[:, 3] - (ah[:, 1] + slope_w * (anchors[:, 3] - anchors[:, 1]))
-            delta = np.nanmean(np.stack([dl, dr]), axis=0)
+            delta = np.where(np.isnan(dl), dr, np.where(np.isnan(dr), dl, 0.5 * (dl + dr)))  # nanmean, no warning
             mis = 0.5 * np.abs(dl - dr)          # the edges disagree: crown, ruts
         delta = np.where(np.isfinite(delta), delta, 0.0)
         mis = np.where(np.isfinite(mis), mis, 0.0)

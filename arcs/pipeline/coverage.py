@@ -11,9 +11,11 @@ The drive is the hull of the host-time spans of every usable stream.  A
 stream misses the part of the drive before its first sample, after its
 last one, and its internal gaps longer than :data:`GAP_S` (or 10 sample
 periods).  It covers *materially less* when it misses more than
-``max(MATERIAL_S, MATERIAL_FRACTION * drive)``: the start-up skew between
-the streams of a logger (a tenth of a second) and an IMU gap of a few
-samples are not material; half a drive is.
+``max(MATERIAL_S, MATERIAL_FRACTION * drive)``, not counting up to
+:data:`SKEW_S` at either end (the start-up skew between the streams of a
+logger) : an IMU gap of a few samples is not material; half a drive is.
+Any missing stretch longer than GAP_S that holds a detected structure is
+marked in the results even when it is not material.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ __all__ = ["StreamCoverage", "stream_times", "time_order_problem", "assess", "ma
            "GAP_S", "MATERIAL_S", "MATERIAL_FRACTION"]
 
 GAP_S = 0.25                 # an internal gap counts as missing from this long on
+SKEW_S = 1.0                 # a stream may start or end this much after/before the others
 MATERIAL_S = 0.25            # missing less than this never matters ...
 MATERIAL_FRACTION = 0.05     # ... nor less than this share of the drive
 
@@ -47,6 +50,7 @@ class StreamCoverage:
     gaps: list = field(default_factory=list)      # [(t0, t1)] internal gaps > GAP_S
     missing: list = field(default_factory=list)   # [(t0, t1)] of the drive without data
     missing_s: float = 0.0
+    counted_s: float = 0.0            # missing_s without up to SKEW_S at either end
     drive_s: float = 0.0
     detail: str = ""                  # what the reader met, for the error line
 
@@ -56,7 +60,7 @@ class StreamCoverage:
 
     @property
     def material(self) -> bool:
-        return self.usable and self.missing_s > max(MATERIAL_S, MATERIAL_FRACTION * self.drive_s)
+        return self.usable and self.counted_s > max(MATERIAL_S, MATERIAL_FRACTION * self.drive_s)
 
 
 def _clean(t) -> np.ndarray:
@@ -137,6 +141,8 @@ def assess(covs: list[StreamCoverage], allow_missing=(), allow_partial: bool = F
             miss.append((c.t_last, hi))
         c.missing = miss
         c.missing_s = float(sum(b - a for a, b in miss))
+        c.counted_s = float(sum(b - a for a, b in c.gaps if b - a > GAP_S)
+                            + max(0.0, c.t_first - lo - SKEW_S) + max(0.0, hi - c.t_last - SKEW_S))
     for c in covs:
         if not c.usable and c.sensor not in allow:
             what = f"0 usable {c.unit}" if c.samples == 0 else f"only {c.samples} usable {c.unit}"
@@ -145,7 +151,8 @@ def assess(covs: list[StreamCoverage], allow_missing=(), allow_partial: bool = F
                                f"(--allow-missing {c.sensor} processes without it)")
     for c in covs:
         if c.material and not (allow_partial or c.sensor in allow):
-            big = sorted(sorted(c.missing, key=lambda ab: ab[0] - ab[1])[:3])
+            big = sorted(sorted([m for m in c.missing if m[1] - m[0] >= 0.05],
+                                key=lambda ab: ab[0] - ab[1])[:3])
             where = ", ".join(f"{a - lo:.1f}-{b - lo:.1f} s" for a, b in big)
             raise SessionError(f"{c.file}: covers {drive - c.missing_s:.1f} s of the {drive:.1f} s drive; "
                                f"{c.missing_s:.1f} s ({100 * c.missing_s / max(drive, 1e-9):.0f} %) missing "
@@ -167,15 +174,19 @@ def mark_results(results: dict, covs: list[StreamCoverage], chainage) -> None:
     missing_sensors = sorted(c.sensor for c in covs if not c.usable)
     stretches = []
     t0 = min((x.t_first for x in covs if x.usable), default=0.0)
+    spans = [(s.get("start_chainage_m"), s.get("end_chainage_m")) for s in results.get("structures", [])]
     for c in covs:
-        if not (c.material or not c.usable):
-            continue
         for a, b in c.missing:
-            ca, cb = float(chainage(a)), float(chainage(b))
+            if c.usable and b - a <= GAP_S:
+                continue
+            ca, cb = sorted((float(chainage(a)), float(chainage(b))))
+            near = any(lo is None or hi is None or (ca <= hi + 1.0 and cb >= lo - 1.0) for lo, hi in spans)
+            if not (c.material or not c.usable or near):
+                continue          # a start-up skew, a short gap where nothing was found
             stretches.append({"sensor": c.sensor, "file": Path(c.file).name, "whole_drive": not c.usable,
                               "from_s": round(a - t0, 3),
                               "duration_s": round(b - a, 3),
-                              "from_chainage_m": round(min(ca, cb), 2), "to_chainage_m": round(max(ca, cb), 2)})
+                              "from_chainage_m": round(ca, 2), "to_chainage_m": round(cb, 2)})
     results["partial"] = bool(stretches)
     results["missing_sensors"] = missing_sensors
     if stretches:

@@ -29,11 +29,13 @@ skipping them (tests/pipeline/test_process.py checks both).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import importlib
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,7 +66,9 @@ __all__ = ["ProcessOptions", "ProcessResult", "process_session", "OUTPUT_FILES"]
 
 # files whose presence means "this folder already holds results"
 OUTPUT_FILES = ("results.json", "clearances.csv", "model.ply", "points.parquet", "quality.json",
-                "report.html", "report.pdf")
+                "report.html", "report.pdf", "model.las")
+# present while a run has not finished (or after it failed)
+INCOMPLETE_MARKER = "INCOMPLETE.txt"
 
 CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lane", "clearance_m",
               "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
@@ -326,6 +330,9 @@ def _check_out(out: Path, force: bool) -> None:
                             "use --force to overwrite or choose another --out")
         for n in present:
             (out / n).unlink()
+        (out / INCOMPLETE_MARKER).unlink(missing_ok=True)
+        for p in out.glob(".*.partial"):
+            p.unlink()
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -576,7 +583,6 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     -------
     ProcessResult (results dict, quality dict, per-stage timings in s).
     """
-    from arcs import __version__
     from arcs.session import load_session
 
     opts = options or ProcessOptions()
@@ -587,6 +593,34 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     session = load_session(session_dir)
     out = Path(out_dir)
     _check_out(out, opts.force)
+    # until the run is complete the folder says so; every output is written
+    # under a partial name and renamed when complete (issue 23)
+    marker = out / INCOMPLETE_MARKER
+    marker.write_text(f"arcs process {session.folder} started {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}"
+                      " and has not finished: the files in this folder are not a complete result.\n")
+    try:
+        res = _process(session, out, opts, t_start, timer)
+    except BaseException as err:
+        _failed(out, marker, err)
+        raise
+    marker.unlink(missing_ok=True)
+    return res
+
+
+def _failed(out: Path, marker: Path, err: BaseException) -> None:
+    """After a failed run: no partial file, no complete-looking results.json;
+    the marker says why (best effort: the disk may be full)."""
+    for p in out.glob(".*.partial"):
+        p.unlink(missing_ok=True)
+    (out / "results.json").unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        with open(marker, "a") as fh:
+            fh.write(f"It failed: {type(err).__name__}: {err}\n")
+
+
+def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -> ProcessResult:
+    from arcs import __version__
+
     g = _global_pass(session, opts, timer)
     poses, traj = g["poses"], g["traj"]
     # the attitude and odometry samples went into the trajectory: not kept
@@ -642,7 +676,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                                ("t", pa.float64()), ("x", pa.float64()), ("y", pa.float64()),
                                ("z", pa.float64()), ("range_m", pa.float32()),
                                ("remission", pa.float32()), ("mixed", pa.bool_()), ("cls", pa.uint8())])
-        pq_writer = pq.ParquetWriter(out / "points.parquet", pq_schema)
+        pq_writer = pq.ParquetWriter(_partial(out / "points.parquet"), pq_schema)
     ply = None
     if models is not None:
         ply = models.PlyWriter(out / "model.ply", comment=f"ARCS {__version__} session {session.id}")
@@ -653,6 +687,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     if progress is not None:
         progress.start()
         task = progress.add_task("georeferencing", total=n_win)
+    ok = False
     try:
         for w in range(n_win):
             clouds, scans = {}, {}
@@ -743,13 +778,19 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
             timer.add("write", t)
             if task is not None:
                 progress.advance(task)
+        ok = True
     finally:
         if progress is not None:
             progress.stop()
         if pq_writer is not None:
             pq_writer.close()
+            if ok:
+                os.replace(_partial(out / "points.parquet"), out / "points.parquet")
         if ply is not None:
-            ply.close()
+            if ok:
+                ply.close()
+            else:
+                ply.abort()
 
     t = _now()
     structures, details = [], None
@@ -777,8 +818,8 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     _write_csv(out / "clearances.csv", structures)
     # per-stage wall and CPU seconds up to here (the report comes after)
     quality["timings"] = {k: round(v, 4) for k, v in timer.t.items()}
-    (out / "quality.json").write_text(json.dumps(jsonable(quality), indent=1))
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    _write_text(out / "quality.json", json.dumps(jsonable(quality), indent=1))
+    _write_text(out / "results.json", json.dumps(results, indent=1))
     timer.add("results", t)
 
     if opts.report:
@@ -884,7 +925,30 @@ def _points_table(c, ok, schema):
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+def _partial(path: Path) -> Path:
+    return path.with_name(f".{path.name}.partial")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write under a partial name, rename when complete."""
+    tmp = _partial(path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def _write_csv(path: Path, structures) -> None:
+    tmp = _partial(path)
+    try:
+        _write_csv_to(tmp, structures)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_csv_to(path: Path, structures) -> None:
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 from arcs.report.html import ReportOptions
@@ -66,12 +67,19 @@ def write_report(out_dir, options: ReportOptions | None = None, **kwargs) -> dic
         if ply.is_file() and (not las.is_file() or las.stat().st_mtime < ply.stat().st_mtime):
             ply_to_las(ply, las)
             written["las"] = las
+    from arcs.report.models import atomic_write_text, partial_path
+
     html = render_html(survey, opts, medium="screen")
-    p = out / "report.html"
-    p.write_text(html, encoding="utf-8")
-    written["html"] = p
+    written["html"] = atomic_write_text(out / "report.html", html)
     if opts.pdf:
         from arcs.report.pdf import write_pdf
 
-        written["pdf"] = write_pdf(render_html(survey, opts, medium="print"), out / "report.pdf")
+        # written under a partial name, renamed when complete
+        tmp = partial_path(out / "report.pdf")
+        try:
+            write_pdf(render_html(survey, opts, medium="print"), tmp)
+            os.replace(tmp, out / "report.pdf")
+        finally:
+            tmp.unlink(missing_ok=True)
+        written["pdf"] = out / "report.pdf"
     return written

@@ -27,6 +27,7 @@ mixed pixels and noise 7 (low noise), anything else 1 (unclassified).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from pathlib import Path
@@ -109,6 +110,35 @@ def _columns(path, xyz, remission, cls):
     return xyz, rem, c
 
 
+def partial_path(path) -> Path:
+    """Where an output is written until it is complete: ``.NAME.partial``
+    beside it, renamed to ``NAME`` when done (an interrupted or failed
+    write never leaves a truncated file under the final name)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.partial")
+
+
+@contextlib.contextmanager
+def atomic_output(path, mode: str = "wb", **kw):
+    """``open`` of ``path`` written under :func:`partial_path` and renamed
+    on success; on any failure the partial file is removed."""
+    path = Path(path)
+    tmp = partial_path(path)
+    try:
+        with open(tmp, mode, **kw) as fh:
+            yield fh
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path, text: str, encoding: str = "utf-8") -> Path:
+    with atomic_output(path, "w", encoding=encoding) as fh:
+        fh.write(text)
+    return Path(path)
+
+
 class PlyWriter:
     """Stream points into a binary little-endian PLY file.
 
@@ -124,8 +154,9 @@ class PlyWriter:
         self.path = Path(path)
         self.count = 0
         self._comment = comment.replace("\n", " ")[:200]
+        self._tmp = partial_path(self.path)
         try:
-            self._fh = open(self.path, "wb")
+            self._fh = open(self._tmp, "wb")
         except OSError as err:
             raise ArcsError(f"{self.path}: cannot write: {err.strerror}") from None
         self._fh.write(self._header(0))
@@ -156,18 +187,33 @@ class PlyWriter:
         self.count += len(rec)
 
     def close(self) -> None:
-        """Patch the vertex count into the header and close the file."""
+        """Patch the vertex count into the header, close the file and give
+        it its final name."""
         if self._fh.closed:
             return
-        self._fh.seek(0)
-        self._fh.write(self._header(self.count))
-        self._fh.close()
+        try:
+            self._fh.seek(0)
+            self._fh.write(self._header(self.count))
+            self._fh.close()
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Close and remove the incomplete file (nothing under the final name)."""
+        with contextlib.suppress(OSError):
+            self._fh.close()
+        self._tmp.unlink(missing_ok=True)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 def write_ply(path, xyz, remission=None, cls=None, comment: str = "") -> int:
@@ -251,9 +297,10 @@ class LasWriter:
         self._system_id = system_id[:32]
         self._w = None
         self._classes = np.zeros(256, np.int64)
+        self._tmp = partial_path(self.path)
         try:
             # fail early on an unwritable path
-            open(self.path, "wb").close()
+            open(self._tmp, "wb").close()
         except OSError as err:
             raise ArcsError(f"{self.path}: cannot write: {err.strerror}") from None
 
@@ -276,7 +323,7 @@ class LasWriter:
         # gps_time is "adjusted standard GPS time" (GPS seconds - 1e9; bit 0)
         header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
         self._header = header
-        self._w = laspy.open(self.path, mode="w", header=header)
+        self._w = laspy.open(self._tmp, mode="w", header=header)
 
     def write(self, xyz, remission=None, cls=None, mixed=None, t=None) -> None:
         """Append points.
@@ -310,18 +357,36 @@ class LasWriter:
         self.count += len(xyz)
 
     def close(self) -> None:
-        """Finish the header (counts, bounds) and close the file."""
-        if self._w is None:
-            self._open(np.zeros((0, 3)))
-        self._w.close()
-        self._w = False  # closed
+        """Finish the header (counts, bounds), close the file and give it
+        its final name."""
+        try:
+            if self._w is None:
+                self._open(np.zeros((0, 3)))
+            self._w.close()
+            self._w = False  # closed
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Close and remove the incomplete file (nothing under the final name)."""
+        if self._w:
+            with contextlib.suppress(Exception):
+                self._w.close()
+        self._w = False
+        self._tmp.unlink(missing_ok=True)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        if self._w is not False:
+    def __exit__(self, exc_type, *exc):
+        if self._w is False:
+            return
+        if exc_type is None:
             self.close()
+        else:
+            self.abort()
 
 
 def write_las(path, xyz, remission=None, cls=None, mixed=None, t=None) -> int:
