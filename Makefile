@@ -10,11 +10,12 @@ ARCS    := $(BIN)/arcs
 SAMPLE  := data/sample/tunnel-apb
 DEMO    := build/demo
 
-.PHONY: demo test bench lint sysdeps clean help
+.PHONY: demo test fuzz bench lint sysdeps clean help
 
 help:
 	@echo "make demo   simulate-free demo on the sample session: process, report, print clearances"
-	@echo "make test   run the test suite"
+	@echo "make test   run the test suite (with 10,000 fuzzed reader inputs)"
+	@echo "make fuzz   fuzz every reader with FUZZ_N inputs (default 500000), new seed; failures saved to tests/io/fuzz_corpus"
 	@echo "make bench  benchmarks (decode, mixed pixels, pipeline) with baselines side by side"
 	@echo "make lint   ruff"
 
@@ -40,6 +41,10 @@ demo: sysdeps $(STAMP)
 
 test: sysdeps $(STAMP)
 	$(BIN)/python -m pytest -q
+
+FUZZ_N ?= 500000
+fuzz: sysdeps $(STAMP)
+	$(BIN)/python -m tests.io.fuzz --n $(FUZZ_N) --save
 
 bench: sysdeps $(STAMP)
 	$(BIN)/python -m bench

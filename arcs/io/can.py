@@ -372,7 +372,13 @@ def decode_signal(sig, data: np.ndarray) -> np.ndarray:
             v = np.where(v >= (1 << (sig.length - 1)), v - (1 << sig.length), v)
     else:
         v = raw.astype(np.int64) if sig.length < 64 else raw
-    return v.astype(np.float64) * float(sig.scale) + float(sig.offset)
+    scale, offset = float(sig.scale), float(sig.offset)
+    with np.errstate(over="ignore", invalid="ignore"):
+        phys = v.astype(np.float64) * scale + offset
+    if not (np.isfinite(scale) and np.isfinite(offset)) or not np.isfinite(phys).all():
+        raise DecodeError(f"signal {sig.name}: scale {sig.scale} and offset {sig.offset} give "
+                          "values beyond the floating-point range")
+    return phys
 
 
 def _raw_signal(sig, data: np.ndarray) -> np.ndarray:
