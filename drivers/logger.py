@@ -52,13 +52,41 @@ def _utc(ns: int) -> str:
     return datetime.fromtimestamp(ns / 1e9, UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
-def _atomic_write(path: Path, text: str) -> None:
+_RESERVE = 16 << 10     # logger.json keeps this much room for its final rewrite
+
+
+def _atomic_write(path: Path, text: str, reserve: int = 0) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename; the
+    temporary file never stays behind.  ``reserve``: pad the file with
+    spaces (JSON whitespace) to at least this many bytes, so that a later
+    :func:`_overwrite_in_place` has room without allocating (a full disk)."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
+    data = text.encode("utf-8")
+    if reserve:
+        data += b" " * (max(reserve, 2 * len(data)) - len(data)) + b"\n"
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _overwrite_in_place(path: Path, text: str) -> None:
+    """Rewrite ``path`` over its own bytes, padded with spaces to its size:
+    no new block is needed, so this works on a full disk.  Raises OSError
+    when the text is longer than the file."""
+    data = text.encode("utf-8")
+    with open(path, "r+b") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if len(data) + 1 > size:
+            raise OSError(28, "no room reserved in the file")
+        fh.write(data + b" " * (size - len(data) - 1) + b"\n")
         fh.flush()
         os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 class Logger:
@@ -230,10 +258,17 @@ class Logger:
         }
 
     def _write_logger_json(self) -> None:
+        text = json.dumps(self.logger_doc(), indent=1)
+        path = self.out / "logger.json"
         try:
-            _atomic_write(self.out / "logger.json", json.dumps(self.logger_doc(), indent=1))
+            _atomic_write(path, text, reserve=_RESERVE)
         except OSError as err:
-            log.warning("%s: cannot update logger.json: %s", self.out, err.strerror)
+            # a full disk: the file's reserved room takes the new state in
+            # place (the final state, stopped_utc, must reach the disk)
+            try:
+                _overwrite_in_place(path, text)
+            except OSError:
+                log.warning("%s: cannot update logger.json: %s", self.out, err.strerror)
 
     # -- running ----------------------------------------------------------------
     def _on_fatal(self, dev, err: Exception) -> None:

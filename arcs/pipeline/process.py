@@ -815,7 +815,7 @@ def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -
     quality["points"] = {"parquet_rows": n_points, "model_points": n_model}
     quality["chainage_m"] = distance
     _write_details(out, details)
-    _write_csv(out / "clearances.csv", structures)
+    _write_csv(out / "clearances.csv", results["structures"])
     # per-stage wall and CPU seconds up to here (the report comes after)
     quality["timings"] = {k: round(v, 4) for k, v in timer.t.items()}
     _write_text(out / "quality.json", json.dumps(jsonable(quality), indent=1))
