@@ -58,7 +58,7 @@ def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_
         if err.errno not in _ENV_ERRNOS:
             raise
         where = err.filename or out
-        rest = "the outputs there are incomplete" if str(where) == str(out) else \
+        rest = "the outputs there are incomplete (see INCOMPLETE.txt)" if str(where) == str(out) else \
             f"the outputs in {out} are incomplete"
         raise ArcsError(f"{where}: {err.strerror or err}; {rest}") from None
     if not quiet:
