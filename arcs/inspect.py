@@ -300,5 +300,6 @@ def inspect_cmd(session: Path, as_json: bool) -> None:
     # problems; arcs process refuses them unless --allow-partial)
     bad = [s for s in rep["streams"] if s.get("unusable") or s.get("time_order")]
     if bad:
-        raise ArcsError(f"{len(bad)} stream(s) unusable; first: {session / bad[0]['file']}: "
-                        f"{bad[0]['problems'][0]}")
+        where, what = str(session / bad[0]["file"]), bad[0]["problems"][0]
+        raise ArcsError(f"{len(bad)} stream(s) unusable; first: "
+                        + (what if what.startswith(where) else f"{where}: {what}"))

@@ -681,7 +681,10 @@ def _decode_group(rows, where, packets, pc, stf, vec, seen, st) -> None:
         elif name == "sample_time_fine":
             stf[where] = v
         else:
-            vec[name][where] = v
+            # a corrupt float may be a signalling NaN: it becomes NaN (absent)
+            # without the FPU's "invalid value" warning reaching the user
+            with np.errstate(invalid="ignore"):
+                vec[name][where] = v
             seen[name] = True
 
 
