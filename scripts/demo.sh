@@ -30,7 +30,8 @@ res = json.loads((out / "results.json").read_text())
 print(f"session {res['session']}   distance {res['distance_m']:.1f} m")
 for m in res.get("missing", []):
     what = "no usable data" if m.get("whole_drive") else \
-        f"{m['duration_s']:.1f} s without data, chainage {m['from_chainage_m']:.1f} to {m['to_chainage_m']:.1f} m"
+        f"{m['duration_s']:.1f} s without data, chainage {m['from_chainage_m'] or 0:.1f} to " + \
+        (f"{m['to_chainage_m']:.1f} m" if m.get("to_chainage_m") is not None else "the end (no trajectory)")
     print(f"PARTIAL: {m['sensor']} ({m['file']}): {what}")
 rows = [(s, l) for s in res.get("structures", []) for l in s.get("lanes", [])]
 if not rows:

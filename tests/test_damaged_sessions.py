@@ -168,3 +168,21 @@ def test_disk_full_leaves_no_complete_looking_results(tmp_path, capsys, monkeypa
     assert "results.json" not in names and "model.las" not in names
     assert not [n for n in names if n.endswith(".partial")]
     assert "failed" in (out / "INCOMPLETE.txt").read_text()
+
+
+def test_partial_stream_allowed_marks_the_stretch(tmp_path, intact):
+    """The odometer log cut in half: with --allow-partial the drive ends
+    where the trajectory does, the stretch after it is listed (its chainage
+    unknown), and the APB before the cut is measured as in the intact session."""
+    ses = damage.make_case(SAMPLE, tmp_path / "s", "odometer-half")
+    res = _process(ses, tmp_path / "o", allow_partial=True, report=False).results
+    assert res["partial"] is True and res["missing_sensors"] == []
+    (miss,) = res["missing"]
+    assert miss["sensor"] == "odometer" and not miss["whole_drive"]
+    assert miss["to_chainage_m"] is None and miss["duration_s"] > 1.5
+    assert res["distance_m"] < intact["distance_m"] - 20
+    a, b = _lanes(intact), _lanes(res)
+    assert {k for k in b if k[0] == 1} == {k for k in a if k[0] == 1}
+    for k in b:
+        if k[0] == 1:
+            assert abs(a[k]["clearance_m"] - b[k]["clearance_m"]) <= 0.020 and "without" not in b[k]

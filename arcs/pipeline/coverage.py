@@ -166,11 +166,13 @@ def assess(covs: list[StreamCoverage], allow_missing=(), allow_partial: bool = F
                         for c in covs}}
 
 
-def mark_results(results: dict, covs: list[StreamCoverage], chainage) -> None:
+def mark_results(results: dict, covs: list[StreamCoverage], chainage, t_range=None) -> None:
     """Say in ``results`` (results.json) which sensor or stretch is missing:
     top-level ``partial``, ``missing_sensors``, ``missing`` (stretches), and
     ``without`` on every structure and lane whose stretch a missing sensor
-    does not cover.  ``chainage(t)`` maps host seconds to chainage."""
+    does not cover.  ``chainage(t)`` maps host seconds to chainage over
+    the trajectory's times ``t_range``; a stretch beyond them has no
+    known chainage there (``null``: the drive went on without a trajectory)."""
     missing_sensors = sorted(c.sensor for c in covs if not c.usable)
     stretches = []
     t0 = min((x.t_first for x in covs if x.usable), default=0.0)
@@ -181,12 +183,15 @@ def mark_results(results: dict, covs: list[StreamCoverage], chainage) -> None:
                 continue
             ca, cb = sorted((float(chainage(a)), float(chainage(b))))
             near = any(lo is None or hi is None or (ca <= hi + 1.0 and cb >= lo - 1.0) for lo, hi in spans)
+            lo_t, hi_t = t_range if t_range is not None else (a, b)
+            c_from = round(ca, 2) if a >= lo_t - 0.05 else None
+            c_to = round(cb, 2) if b <= hi_t + 0.05 else None
             if not (c.material or not c.usable or near):
                 continue          # a start-up skew, a short gap where nothing was found
             stretches.append({"sensor": c.sensor, "file": Path(c.file).name, "whole_drive": not c.usable,
                               "from_s": round(a - t0, 3),
                               "duration_s": round(b - a, 3),
-                              "from_chainage_m": round(ca, 2), "to_chainage_m": round(cb, 2)})
+                              "from_chainage_m": c_from, "to_chainage_m": c_to})
     results["partial"] = bool(stretches)
     results["missing_sensors"] = missing_sensors
     if stretches:
@@ -195,7 +200,8 @@ def mark_results(results: dict, covs: list[StreamCoverage], chainage) -> None:
         lo, hi = s.get("start_chainage_m"), s.get("end_chainage_m")
         without = sorted({m["sensor"] for m in stretches
                           if m["whole_drive"] or lo is None or hi is None
-                          or (m["from_chainage_m"] <= hi + 1.0 and m["to_chainage_m"] >= lo - 1.0)})
+                          or ((m["from_chainage_m"] is None or m["from_chainage_m"] <= hi + 1.0)
+                              and (m["to_chainage_m"] is None or m["to_chainage_m"] >= lo - 1.0))})
         if without:
             s["without"] = without
             for ln in s.get("lanes", []):

@@ -808,7 +808,7 @@ def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -
     results = {"arcs_version": __version__, "session": session.id,
                "session_dir": str(Path(session.folder).resolve()),
                "distance_m": round(distance, 3), "structures": jsonable(structures)}
-    _cov.mark_results(results, g["covs"], poses.chainage)
+    _cov.mark_results(results, g["covs"], poses.chainage, (float(traj.t[0]), float(traj.t[-1])))
     quality = g["quality"]
     for sid, st in streams.items():
         quality["streams"][sid]["reader_chunks"] = jsonable(st.stats)

@@ -306,7 +306,8 @@ def missing_lines(res, units) -> list[str]:
                 if m.get("whole_drive") else
                 f"{m.get('sensor')} ({m.get('file')}): no data for {_fmt_value(_fnum(m.get('duration_s')))} s, "
                 f"chainage {units.dist(_fnum(m.get('from_chainage_m')))} to "
-                f"{units.dist(_fnum(m.get('to_chainage_m')))}")
+                + (units.dist(_fnum(m.get('to_chainage_m'))) if m.get("to_chainage_m") is not None
+                   else "the end of the drive (no trajectory there: structures may be undetected)"))
         out.append(what)
     hit = [f"structure {s.get('id')} (without {', '.join(map(str, s.get('without')))})"
            for s in res.get("structures") or [] if isinstance(s, dict) and s.get("without")]
