@@ -116,15 +116,17 @@ class RecStats:
     def time_order_problem(self, path) -> str | None:
         """A sentence naming what is wrong with this stream's host times
         when too many records are out of order to be a glitch (more than
-        1 % of the records and more than 2 of them), else None.  One odd
-        stamp (a clock glitch, a host time of 0) is not a problem."""
+        1 % of the records and more than 2 of them go back, or more than
+        10 % repeat the time of the one before), else None.  One odd stamp
+        (a clock glitch, a host time of 0) is not a problem, nor a few
+        recv() chunks stamped alike."""
         n = max(1, self.records)
         lim = max(2, n // 100)
         if self.time_back_records > lim:
             return (f"{path}: host times go backwards in {self.time_back_records} of {n} records "
                     f"(first at offset {self.time_back_at}, by up to {self.time_back_max_s:.3f} s): "
                     "the recording clock was set back or records are out of order")
-        if self.time_repeat_records > lim:
+        if self.time_repeat_records > max(lim, n // 10):
             return (f"{path}: {self.time_repeat_records} of {n} records repeat the host time of the "
                     f"record before (first at offset {self.time_repeat_at}): records written twice?")
         return None

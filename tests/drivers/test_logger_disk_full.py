@@ -71,3 +71,32 @@ def test_final_state_on_a_real_full_filesystem(tmp_path):
         assert sorted(p.name for p in mnt.iterdir()) == ["filler", "logger.json"]
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_arcs_log_on_a_full_disk_records_its_final_state(shared_emulator, tmp_path):
+    """arcs log into a 1 MB filesystem: the disk fills, the logger stops
+    with one error line, and logger.json says it stopped (stopped_utc,
+    stop_reason), with no temporary file left."""
+    from tests.drivers.conftest import arcs
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+                                           capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here")
+    try:
+        out = mnt / "s"
+        p = arcs("log", "--config", shared_emulator, "--out", out, "--quiet")
+        try:
+            _, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            raise
+        assert p.returncode == 2, err
+        assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("arcs: error: ")
+        doc = json.loads((out / "logger.json").read_text())
+        assert doc["stopped_utc"] is not None and doc["stop_reason"]
+        assert "failed" in {d["state"] for d in doc["devices"].values()}
+        assert not [q.name for q in out.iterdir() if q.name.endswith(".tmp")]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
