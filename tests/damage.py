@@ -181,6 +181,11 @@ CASES = {
     "lms111-time-back": ("lms111.rec", time_step_back, "error"),
     "lms111-twice": ("lms111.rec", records_twice, "error"),
     "lms111-kind": ("lms111.rec", kind, "error"),
+    "imu-header-only": ("imu.rec", header_only, "error"),
+    "lms4000-half": ("lms4000.rec", lambda p: truncate_records(p, 0.5), "error"),
+    "odometer-twice": ("odometer.log", lambda p: Path(p).write_bytes(
+        b"".join(ln + ln for ln in Path(p).read_bytes().splitlines(keepends=True))), "error"),
+    "imu-is-lms111": ("imu.rec", lambda p: replace_with(p, "lms111.rec"), "error"),
     # harmless
     "lms111-crc-5pct": ("lms111.rec", lambda p: crc_bad(p, every=20), "same"),
     "lms4000-crc-5pct": ("lms4000.rec", lambda p: crc_bad(p, every=20), "same"),
