@@ -132,4 +132,7 @@ def test_process_disk_full_is_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     # (the sample's own data warnings come before it)
     errors = [ln for ln in r.stderr.splitlines() if not ln.startswith("WARNING ")]
-    assert errors == [f"arcs: error: {out}: No space left on device; the outputs there are incomplete"]
+    assert errors == [f"arcs: error: {out}: No space left on device; the outputs there are incomplete "
+                      "(see INCOMPLETE.txt)"]
+    assert (out / "INCOMPLETE.txt").is_file() and not (out / "results.json").exists()
+    assert not (out / "model.ply").exists() and not list(out.glob(".*.partial"))
