@@ -1034,9 +1034,11 @@ class _Decoder:
                     step_deg[sel] = a[p + "step"] / 10000.0
                 bits_of[name] = max(bits_of.get(name, 0), bits)
                 if count:
-                    found.setdefault(name, []).append(
-                        (sel, count, a[p + "values"], a[p + "scale"].astype(np.float64),
-                         a[p + "offset"].astype(np.float64)))
+                    # a corrupt f32 may be a signalling NaN: NaN, without the
+                    # FPU's "invalid value" warning (_scaled drops such values)
+                    with np.errstate(invalid="ignore"):
+                        sc64, off64 = a[p + "scale"].astype(np.float64), a[p + "offset"].astype(np.float64)
+                    found.setdefault(name, []).append((sel, count, a[p + "values"], sc64, off64))
 
         def assemble(parts, fn, dtype):
             if single and len(parts) == 1 and parts[0][1] == bmax:
@@ -1145,15 +1147,21 @@ def _strings(a, fld: str, ln: int) -> list[str]:
 
 
 def _scaled(raw: np.ndarray, scale: np.ndarray, off: np.ndarray, dist: bool) -> np.ndarray:
-    """value * scale + offset in float64, per scan; a DIST value 0 stays 0 (no echo)."""
+    """value * scale + offset in float64, per scan; a DIST value 0 stays 0 (no echo).
+    A corrupt scale or offset (NaN, infinite) gives 0 (no echo), not NaN
+    ranges nor a numpy warning."""
     v = raw.astype(np.float64)
-    if not np.all(scale == 1.0):
-        v *= scale[:, None]
-    if np.any(off != 0.0):
-        zero = raw == 0 if dist else None
-        v += off[:, None]
-        if dist:
-            v[zero] = 0.0
+    bad = not (np.isfinite(scale).all() and np.isfinite(off).all())
+    with np.errstate(invalid="ignore", over="ignore"):
+        if not np.all(scale == 1.0):
+            v *= scale[:, None]
+        if np.any(off != 0.0):
+            zero = raw == 0 if dist else None
+            v += off[:, None]
+            if dist:
+                v[zero] = 0.0
+    if bad:        # finite f32 scale and offset keep |v| far below the float64 range
+        v[~np.isfinite(v)] = 0.0
     return v
 
 

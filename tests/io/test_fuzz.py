@@ -64,3 +64,23 @@ def test_fuzz_corpus(path):
         fuzz.replay(path.parent.name, data)
     except ArcsError as err:
         assert str(err)        # a message the user can read
+
+
+def test_corrupt_scale_is_no_echo_not_nan():
+    """A DIST1 scale that is NaN or infinite (a corrupt f32 with a good XOR)
+    gives 'no echo', not NaN ranges nor a numpy warning."""
+    import warnings
+
+    import numpy as np
+
+    from arcs.io.sick import decode_stream, encode_scans
+
+    for scale in (float("nan"), float("inf")):
+        data = bytes(encode_scans(telegram_counter=[0, 1], scan_counter=[0, 1],
+                                  time_since_startup_us=[1000, 21000], time_of_transmission_us=[1500, 21500],
+                                  scan_freq_hz=50.0, meas_freq_hz=27000.0, start_angle_deg=-45.0,
+                                  step_deg=0.5, dist1=np.full((2, 5), 1000), dist_scale=scale))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            ss = decode_stream(data, np.array([len(data)]), np.array([1_773_483_300_000_000_000]), ())
+        assert len(ss) == 2 and np.all(ss.ranges_mm == 0.0)
