@@ -663,6 +663,9 @@ class ScanIndex:
     # where each scan's telegram is in the file and whether it holds an
     # echo (ScanMap): iter_sick(skip_empty=True, index=) then reads only those
     scan_map: object = None
+    # what the .rec reader met (arcs.io.rec.RecStats: CRC failures, host
+    # times out of order)
+    rec_stats: object = None
 
     def __len__(self) -> int:
         return int(self.scan.shape[0])
@@ -1031,9 +1034,11 @@ class _Decoder:
                     step_deg[sel] = a[p + "step"] / 10000.0
                 bits_of[name] = max(bits_of.get(name, 0), bits)
                 if count:
-                    found.setdefault(name, []).append(
-                        (sel, count, a[p + "values"], a[p + "scale"].astype(np.float64),
-                         a[p + "offset"].astype(np.float64)))
+                    # a corrupt f32 may be a signalling NaN: NaN, without the
+                    # FPU's "invalid value" warning (_scaled drops such values)
+                    with np.errstate(invalid="ignore"):
+                        sc64, off64 = a[p + "scale"].astype(np.float64), a[p + "offset"].astype(np.float64)
+                    found.setdefault(name, []).append((sel, count, a[p + "values"], sc64, off64))
 
         def assemble(parts, fn, dtype):
             if single and len(parts) == 1 and parts[0][1] == bmax:
@@ -1142,15 +1147,21 @@ def _strings(a, fld: str, ln: int) -> list[str]:
 
 
 def _scaled(raw: np.ndarray, scale: np.ndarray, off: np.ndarray, dist: bool) -> np.ndarray:
-    """value * scale + offset in float64, per scan; a DIST value 0 stays 0 (no echo)."""
+    """value * scale + offset in float64, per scan; a DIST value 0 stays 0 (no echo).
+    A corrupt scale or offset (NaN, infinite) gives 0 (no echo), not NaN
+    ranges nor a numpy warning."""
     v = raw.astype(np.float64)
-    if not np.all(scale == 1.0):
-        v *= scale[:, None]
-    if np.any(off != 0.0):
-        zero = raw == 0 if dist else None
-        v += off[:, None]
-        if dist:
-            v[zero] = 0.0
+    bad = not (np.isfinite(scale).all() and np.isfinite(off).all())
+    with np.errstate(invalid="ignore", over="ignore"):
+        if not np.all(scale == 1.0):
+            v *= scale[:, None]
+        if np.any(off != 0.0):
+            zero = raw == 0 if dist else None
+            v += off[:, None]
+            if dist:
+                v[zero] = 0.0
+    if bad:        # finite f32 scale and offset keep |v| far below the float64 range
+        v[~np.isfinite(v)] = 0.0
     return v
 
 
@@ -1280,6 +1291,7 @@ def _iter_decoded(path, target_bytes: int, index_only: bool, chunk_scans: int = 
             out = emit(*blk, final=True)
         if memo_out is not None:
             memo_out.append(rd.crc_memo())
+            memo_out.append(rd.stats)
         if smap is not None:
             map_out.append(smap.finish(rd._ident))
         if out is not None:
@@ -1439,4 +1451,4 @@ def read_sick_index(path: str | os.PathLike, *, on_chunk=None, chunk_scans: int 
            for k in ("scan", "host_time_ns", "device_time_us", "transmit_time_us",
                      "telegram_counter", "scan_counter", "scan_freq_hz", "n_beams")}
     return ScanIndex(parts[0].sensor, stats=st, crc_memo=memo[0] if memo else None,
-                     scan_map=smap[0] if smap else None, **cat)
+                     scan_map=smap[0] if smap else None, rec_stats=memo[1] if memo else None, **cat)

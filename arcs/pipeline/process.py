@@ -29,11 +29,13 @@ skipping them (tests/pipeline/test_process.py checks both).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import importlib
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +45,7 @@ import numpy as np
 
 from arcs.errors import ArcsError, SessionError
 from arcs.pipeline import clock as _clock
+from arcs.pipeline import coverage as _cov
 from arcs.pipeline.georef import beam_angles, georeference, rows_with_echo, sensor_origins
 from arcs.pipeline.odometry import compute_odometry, yaw_rate_from_gyro, yaw_rate_from_quat
 from arcs.pipeline.quality import jsonable, stream_health, vibration
@@ -63,12 +66,15 @@ __all__ = ["ProcessOptions", "ProcessResult", "process_session", "OUTPUT_FILES"]
 
 # files whose presence means "this folder already holds results"
 OUTPUT_FILES = ("results.json", "clearances.csv", "model.ply", "points.parquet", "quality.json",
-                "report.html", "report.pdf")
+                "report.html", "report.pdf", "model.las")
+# present while a run has not finished (or after it failed)
+INCOMPLETE_MARKER = "INCOMPLETE.txt"
 
 CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lane", "clearance_m",
               "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
-              "may_be_lower_by_m",     # extensions: results.json may_be_lower.by_m, and the lane's
-              "trusted", "doubt")      # trust (docs/CONTRACT-EXTENSIONS.md)
+              "may_be_lower_by_m",     # extensions: results.json may_be_lower.by_m, the lane's
+              "trusted", "doubt",      # trust, and the sensors missing there (lanes[].without;
+              "without")               # docs/CONTRACT-EXTENSIONS.md)
 
 
 @dataclass
@@ -89,6 +95,8 @@ class ProcessOptions:
     model_spacing_overhead_m: float = 0.2   # ... and this dense where a scan sees a structure
     skip_empty_scans: bool = True       # scans without an echo are not decoded, filtered or
                                         # georeferenced (same results; False for tests)
+    allow_missing: tuple = ()           # sensor ids that may deliver nothing or part of the drive
+    allow_partial: bool = False         # any stream may cover materially less of the drive
     extra: dict = field(default_factory=dict)   # passed through to the hooks
 
     def hook_options(self) -> dict:
@@ -323,6 +331,9 @@ def _check_out(out: Path, force: bool) -> None:
                             "use --force to overwrite or choose another --out")
         for n in present:
             (out / n).unlink()
+        (out / INCOMPLETE_MARKER).unlink(missing_ok=True)
+        for p in out.glob(".*.partial"):
+            p.unlink()
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -381,7 +392,9 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     """Clock fits, attitude, odometry and trajectory from the small streams."""
     from arcs.io.can import read_odometer
     from arcs.io.xsens import read_xsens
+    from arcs.session import check_stream_kinds
 
+    check_stream_kinds(session)
     scanners = session.by_kind("sick-lmdscandata")
     imus = session.by_kind("xsens-mtdata2")
     odos = session.by_kind("can-wheel-pulses")
@@ -404,27 +417,41 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
         if len(part):
             pitch_parts.append(_pitch_chunk(part, prof))
 
+    covs = []
     for sc in scanners:
         hook = pitch_hook if pitch_read and sc.id == prof.id else None
         idx = _scan_index(session.path(sc), sc.id, on_chunk=hook, chunk_scans=opts.reader_chunk_scans)
+        rst = getattr(idx, "rec_stats", None)
+        problem = rst.time_order_problem(session.path(sc)) if rst is not None else None
+        if problem:
+            raise SessionError(problem)
         if len(idx) < 2:
             log.warning("%s: %d scans decoded; scanner left out", session.path(sc), len(idx))
             quality["streams"][sc.id] = stream_health(sc.kind, np.zeros(0), idx.stats)
+            covs.append(_cov.stream_times(sc.id, session.path(sc), sc.kind, np.zeros(0), "scans",
+                                          _scanner_detail(idx)))
             continue
         fit = _clock.fit_sick_clock(idx.device_time_us, idx.transmit_time_us, idx.host_time_ns, sc.id)
         index[sc.id], fits[sc.id] = idx, fit
         t_scan[sc.id] = fit.to_host(_clock.unwrap_counter(idx.device_time_us) * 1e-6) - _latency_s(session, sc)
+        covs.append(_cov.stream_times(sc.id, session.path(sc), sc.kind, t_scan[sc.id], "scans"))
         quality["streams"][sc.id] = stream_health(sc.kind, t_scan[sc.id], idx.stats)
         quality["clock"][sc.id] = fit.summary()
     if not index:
+        _cov.assess(covs, (), opts.allow_partial)        # names the first unusable file
         raise SessionError(f"{session.manifest}: no scanner stream holds scans")
     timer.add("index", t)
 
     t = _now()
     imu_cfg = imus[0]
     imu = read_xsens(session.path(imu_cfg))
+    if getattr(imu.stats, "time_order", None):
+        raise SessionError(imu.stats.time_order)
     if len(imu) < 2:
-        raise SessionError(f"{session.path(imu_cfg)}: fewer than 2 IMU samples")
+        st = imu.stats
+        raise SessionError(f"{session.path(imu_cfg)}: {len(imu)} usable IMU samples ({st.records} records, "
+                           f"{st.crc_failures} failed their CRC, {st.checksum_failures} messages failed "
+                           "their checksum); the trajectory cannot be computed without the IMU")
     stf = np.asarray(imu.sample_time_fine)
     if np.all(stf >= 0):
         ifit = _clock.fit_imu_clock(stf, imu.host_time_ns, imu_cfg.id)
@@ -435,6 +462,7 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
                     session.path(imu_cfg))
         t_imu = _clock._ns_to_s(imu.host_time_ns) - _latency_s(session, imu_cfg)
     quality["streams"][imu_cfg.id] = stream_health(imu_cfg.kind, t_imu, getattr(imu, "stats", None))
+    covs.append(_cov.stream_times(imu_cfg.id, session.path(imu_cfg), imu_cfg.kind, t_imu, "samples"))
     has_euler = imu.euler_deg is not None and np.isfinite(imu.euler_deg).any()
     if not has_euler and imu.quat is None:
         raise SessionError(f"{session.path(imu_cfg)}: no orientation (EulerAngles or Quaternion) in the IMU stream")
@@ -451,10 +479,18 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     t = _now()
     odo_cfg = odos[0]
     od = read_odometer(session, odo_cfg)
+    problem = _cov.time_order_problem(session.path(odo_cfg), od.t_ns, "pulse frames")
+    if problem:
+        raise SessionError(problem)
     t_can = _clock._ns_to_s(od.t_ns) - _latency_s(session, odo_cfg)
     quality["streams"][odo_cfg.id] = stream_health(odo_cfg.kind, t_can, getattr(od, "stats", None))
     if t_can.size < 2:
-        raise SessionError(f"{session.path(odo_cfg)}: fewer than 2 odometer samples")
+        raise SessionError(f"{session.path(odo_cfg)}: {t_can.size} usable pulse frames; the trajectory "
+                           "cannot be computed without the odometer")
+    covs.append(_cov.stream_times(odo_cfg.id, session.path(odo_cfg), odo_cfg.kind, t_can, "pulse frames"))
+    # every declared stream delivers data over the drive, or the user said
+    # to go on without it (issue 23)
+    quality["sensor_coverage"] = _cov.assess(covs, opts.allow_missing, opts.allow_partial)
     order = np.flatnonzero(np.concatenate([[True], np.diff(t_can) > 0]))
     p_t = None if od.pressure_kpa is None else _clock._ns_to_s(od.pressure_t_ns) - _latency_s(session, odo_cfg)
     if imu.gyr is not None and np.isfinite(imu.gyr[att.index]).any():
@@ -500,7 +536,27 @@ def _global_pass(session, opts: ProcessOptions, timer: _Timer):
     quality["coverage"] = cover
     timer.add("trajectory", t)
     return dict(scanners=[s for s in scanners if s.id in index], index=index, t_scan=t_scan,
-                fits=fits, traj=traj, poses=poses, odo=odo, att=att, prof_id=prof_id, quality=quality)
+                fits=fits, traj=traj, poses=poses, odo=odo, att=att, prof_id=prof_id, quality=quality,
+                covs=covs)
+
+
+def _scanner_detail(idx) -> str:
+    """What the reader met in a scanner file that gave no usable scan."""
+    rst, st = getattr(idx, "rec_stats", None), idx.stats
+    if rst is not None and rst.records == 0 and not rst.crc_failures:
+        return "the file holds no records" + (" after its header" if not rst.bad_length_at else
+                                              f": invalid record length at offset {rst.bad_length_at}")
+    parts = []
+    if rst is not None:
+        parts.append(f"{rst.records} records")
+        if rst.crc_failures:
+            parts.append(f"{rst.crc_failures} failed their CRC")
+    parts.append(f"{st.telegrams} telegrams")
+    if st.checksum_failures:
+        parts.append(f"{st.checksum_failures} failed their checksum")
+    if st.malformed:
+        parts.append(f"{st.malformed} malformed")
+    return ", ".join(parts)
 
 
 def _model_keep(chain, spacing):
@@ -528,7 +584,6 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     -------
     ProcessResult (results dict, quality dict, per-stage timings in s).
     """
-    from arcs import __version__
     from arcs.session import load_session
 
     opts = options or ProcessOptions()
@@ -539,6 +594,34 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     session = load_session(session_dir)
     out = Path(out_dir)
     _check_out(out, opts.force)
+    # until the run is complete the folder says so; every output is written
+    # under a partial name and renamed when complete (issue 23)
+    marker = out / INCOMPLETE_MARKER
+    marker.write_text(f"arcs process {session.folder} started {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}"
+                      " and has not finished: the files in this folder are not a complete result.\n")
+    try:
+        res = _process(session, out, opts, t_start, timer)
+    except BaseException as err:
+        _failed(out, marker, err)
+        raise
+    marker.unlink(missing_ok=True)
+    return res
+
+
+def _failed(out: Path, marker: Path, err: BaseException) -> None:
+    """After a failed run: no partial file, no complete-looking results.json;
+    the marker says why (best effort: the disk may be full)."""
+    for p in out.glob(".*.partial"):
+        p.unlink(missing_ok=True)
+    (out / "results.json").unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        with open(marker, "a") as fh:
+            fh.write(f"It failed: {type(err).__name__}: {err}\n")
+
+
+def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -> ProcessResult:
+    from arcs import __version__
+
     g = _global_pass(session, opts, timer)
     poses, traj = g["poses"], g["traj"]
     # the attitude and odometry samples went into the trajectory: not kept
@@ -594,7 +677,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                                ("t", pa.float64()), ("x", pa.float64()), ("y", pa.float64()),
                                ("z", pa.float64()), ("range_m", pa.float32()),
                                ("remission", pa.float32()), ("mixed", pa.bool_()), ("cls", pa.uint8())])
-        pq_writer = pq.ParquetWriter(out / "points.parquet", pq_schema)
+        pq_writer = pq.ParquetWriter(_partial(out / "points.parquet"), pq_schema)
     ply = None
     if models is not None:
         ply = models.PlyWriter(out / "model.ply", comment=f"ARCS {__version__} session {session.id}")
@@ -605,6 +688,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     if progress is not None:
         progress.start()
         task = progress.add_task("georeferencing", total=n_win)
+    ok = False
     try:
         for w in range(n_win):
             clouds, scans = {}, {}
@@ -698,13 +782,19 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
             timer.add("model", t)
             if task is not None:
                 progress.advance(task)
+        ok = True
     finally:
         if progress is not None:
             progress.stop()
         if pq_writer is not None:
             pq_writer.close()
+            if ok:
+                os.replace(_partial(out / "points.parquet"), out / "points.parquet")
         if ply is not None:
-            ply.close()
+            if ok:
+                ply.close()
+            else:
+                ply.abort()
 
     t = _now()
     structures, details, road_facts = [], None, []
@@ -725,17 +815,18 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
                "distance_m": round(distance, 3), "structures": jsonable(structures)}
     if road_facts:          # [[road]] of session.toml: applied, contradicted (CONTRACT-EXTENSIONS.md)
         results["road_facts"] = jsonable(road_facts)
+    _cov.mark_results(results, g["covs"], poses.chainage, (float(traj.t[0]), float(traj.t[-1])))
     quality = g["quality"]
     for sid, st in streams.items():
         quality["streams"][sid]["reader_chunks"] = jsonable(st.stats)
     quality["points"] = {"parquet_rows": n_points, "model_points": n_model}
     quality["chainage_m"] = distance
     _write_details(out, details)
-    _write_csv(out / "clearances.csv", structures)
+    _write_csv(out / "clearances.csv", results["structures"])
     # per-stage wall and CPU seconds up to here (the report comes after)
     quality["timings"] = {k: round(v, 4) for k, v in timer.t.items()}
-    (out / "quality.json").write_text(json.dumps(jsonable(quality), indent=1))
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    _write_text(out / "quality.json", json.dumps(jsonable(quality), indent=1))
+    _write_text(out / "results.json", json.dumps(results, indent=1))
     timer.add("results", t)
 
     if opts.report:
@@ -846,7 +937,30 @@ def _points_table(c, ok, schema):
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+def _partial(path: Path) -> Path:
+    return path.with_name(f".{path.name}.partial")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Write under a partial name, rename when complete."""
+    tmp = _partial(path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def _write_csv(path: Path, structures) -> None:
+    tmp = _partial(path)
+    try:
+        _write_csv_to(tmp, structures)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_csv_to(path: Path, structures) -> None:
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()
@@ -857,6 +971,7 @@ def _write_csv(path: Path, structures) -> None:
                        "end_chainage_m": s.get("end_chainage_m")}
                 row.update(lane)
                 row["may_be_lower_by_m"] = (lane.get("may_be_lower") or {}).get("by_m", "")
+                row["without"] = ";".join(lane.get("without") or ())
                 w.writerow(row)
 
 

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -90,17 +91,24 @@ def write_report(out_dir, options: ReportOptions | None = None, *, timings: dict
             ply_to_las(ply, las)
             written["las"] = las
             t = _lap(timings, "las", t)
+    from arcs.report.models import atomic_write_text, partial_path
+
     html = render_html(survey, opts, medium="screen")
-    p = out / "report.html"
-    p.write_text(html, encoding="utf-8")
-    written["html"] = p
+    written["html"] = atomic_write_text(out / "report.html", html)
     if opts.pdf:
         from arcs.report.pdf import write_pdf
 
         # the same figures as report.html (survey.cache), without the viewer
         printed = render_html(survey, opts, medium="print")
         t = _lap(timings, "report", t)
-        written["pdf"] = write_pdf(printed, out / "report.pdf")
+        # written under a partial name, renamed when complete
+        tmp = partial_path(out / "report.pdf")
+        try:
+            write_pdf(printed, tmp)
+            os.replace(tmp, out / "report.pdf")
+        finally:
+            tmp.unlink(missing_ok=True)
+        written["pdf"] = out / "report.pdf"
         t = _lap(timings, "pdf", t)
     _lap(timings, "report", t)
     return written
