@@ -79,6 +79,7 @@ from numba import njit
 
 from arcs.errors import ConfigError
 from arcs.pipeline import lanes as _lanes
+from arcs.pipeline import path_frame as _pf
 from arcs.pipeline import road as _road
 from arcs.pipeline import structures as _structures
 from arcs.pipeline.neighbours import AlongIndex, SweepIndex
@@ -184,15 +185,15 @@ def _overhead_kernel(tab, xyz, usable, B, scan_s, core,
             continue
         r = f // B
         s = scan_s[r]
-        j = _road._seek(tab, s, prev, j)
+        j = _pf._seek(tab, s, prev, j)
         prev = s
         x0, x1, x2 = xyz[f, 0], xyz[f, 1], xyz[f, 2]
         # the previous beam of the same scan lies a few mm along from this
         # one: its section is a far closer start than the scan's
         if r == last_row and last_sh == last_sh:
-            sh, v, h, j = _road._ph_one(tab, x0, x1, x2, last_sh, j, iters_h - 1)
+            sh, v, h, j = _pf._ph_one(tab, x0, x1, x2, last_sh, j, iters_h - 1)
         else:
-            sh, v, h, j = _road._ph_one(tab, x0, x1, x2, s, j, iters_h)
+            sh, v, h, j = _pf._ph_one(tab, x0, x1, x2, s, j, iters_h)
         last_row = r
         last_sh = sh
         if not np.isfinite(h):
@@ -209,8 +210,8 @@ def _overhead_kernel(tab, xyz, usable, B, scan_s, core,
         # along from its vertical section (X - P(sh) = v n + h z, n normal
         # to T); from there the steps of PathFrame.project converge fast
         # (4 um after two, against three from the scan's section)
-        k3, dd3, inside3, j3 = _road._node(tab, sh, j)
-        s3, j3 = _road._p3_one(tab, x0, x1, x2, sh + h * _road._tz(tab, k3, dd3, inside3), j3, iters_3d)
+        k3, dd3, inside3, j3 = _pf._node(tab, sh, j)
+        s3, j3 = _pf._p3_one(tab, x0, x1, x2, sh + h * _pf._tz(tab, k3, dd3, inside3), j3, iters_3d)
         o_sh[n_core] = sh
         o_ds[n_core] = s3 - sh
         o_v[n_core] = v
