@@ -1,7 +1,8 @@
 """Things beside the road (a wall, kerb, guard rail, pier): a lane is
 road, so none lies beyond them and none runs through them.
 
-Entry points: :func:`persistent_beside` (what stands beside the road over
+Entry points: :func:`_beside_road` (per profile scan, the innermost thing
+beside the road on either side), :func:`persistent_beside` (what stands beside the road over
 a length of the drive), :func:`drop_walled_lanes` and
 :func:`clip_to_beside` (the lane model cut to it).
 """
@@ -141,3 +142,17 @@ def clip_to_beside(lm: LaneModel, obst_l, obst_r, *, min_lane_m: float = 2.5, wi
     B[r[cr], last[cr]] = orr[r[cr]]
     src[r[cr], last[cr]] = SRC_WALL
     lm._table = None
+
+
+def _beside_road(v, h, coef, usable, h_band, off_m):
+    """Per profile scan, the innermost place on the left (v > 0) and on
+    the right (v < 0) of something standing beside the road: a usable beam
+    ``h_band`` above the scan's road profile (``coef``: quadratic in v),
+    more than ``off_m`` across from the path; NaN where none."""
+    with np.errstate(invalid="ignore"):
+        hr = coef[:, :1] + coef[:, 1:2] * v + coef[:, 2:3] * v * v
+        hov = h - hr
+        ob = usable & np.isfinite(hov) & (hov > h_band[0]) & (hov < h_band[1]) & (np.abs(v) > off_m)
+        left = np.min(np.where(ob & (v > 0), v, np.inf), axis=1)
+        right = np.max(np.where(ob & (v < 0), v, -np.inf), axis=1)
+    return np.where(np.isfinite(left), left, np.nan), np.where(np.isfinite(right), right, np.nan)

@@ -8,12 +8,14 @@ contacts from the trajectory.  The road is the highest admissible shape,
 its error covers the spread of the admissible ones (docs/blind-road.md).
 
 Entry point: :class:`BlindShapes` (its :meth:`BlindShapes.at`); the
-observation columns ``OBS_*`` and the assumptions ``BLIND``.
+observation columns ``OBS_*`` and the assumptions ``BLIND``;
+:func:`_blind_edges` finds the sector's edges in each profile scan.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 __all__ = ["BlindShapes", "BLIND", "FAMILIES"]
 
@@ -254,3 +256,26 @@ def _wls(A, y, w, ridge: float = 1e-10):
         res = y[cond_ok] - np.einsum("rnk,rk->rn", A[cond_ok], p_[cond_ok])
         chi[cond_ok] = np.sum(w[cond_ok] * res ** 2, axis=1)
     return p_, cov, chi
+
+
+@njit(cache=True)
+def _blind_edges(road, v, o_v, o_h):
+    """Per scan, the innermost road points on either side of the scanner
+    (the profile scanner's blind sector lies between them); where a side
+    holds no road point, the scanner's height off its lateral."""
+    S, B = road.shape
+    lo = np.empty(S)
+    hi = np.empty(S)
+    for r in range(S):
+        a = -np.inf
+        b = np.inf
+        for j in range(B):
+            if road[r, j]:
+                x = v[r, j]
+                if x < o_v[r] and x > a:
+                    a = x
+                elif x > o_v[r] and x < b:
+                    b = x
+        lo[r] = a if a > -np.inf else o_v[r] - o_h[r]
+        hi[r] = b if b < np.inf else o_v[r] + o_h[r]
+    return lo, hi

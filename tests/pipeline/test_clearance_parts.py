@@ -6,6 +6,7 @@ import pytest
 
 from arcs.pipeline import clearance as C
 from arcs.pipeline.neighbours import AlongIndex
+from arcs.pipeline.underside import _near
 
 
 def test_groups_are_flatnonzero_per_sensor_and_lane():
@@ -89,8 +90,8 @@ def test_near_through_the_along_index():
     pk = np.flatnonzero(rng.random(n) < 0.6).astype(np.int32)
     along = AlongIndex(ov["sh"][pk], 0.9)
     for i in rng.integers(0, n, 40):
-        ref = C._near(pk, ov, i, 0.85, 0.15)
-        got = C._near(pk, ov, i, 0.85, 0.15, along)
+        ref = _near(pk, ov, i, 0.85, 0.15)
+        got = _near(pk, ov, i, 0.85, 0.15, along)
         assert np.array_equal(ref, got)
 
 
