@@ -31,9 +31,11 @@ at the end
     the search floor, the drawing data (:mod:`~arcs.pipeline.details`);
   - over all, the posted clearances (:mod:`~arcs.pipeline.posted`).
 
-The concepts of the measurement are mixins of the Analyser (they read its
-options, lane model, sensors and per-structure caches); the module of each
-says which of those it reads.
+The thin-part checks, the lane's trust and the posted clearances are
+functions of the data they are handed; the concepts that share the
+per-structure caches (the per-lane search, the underside, the road under a
+lane, the cross-check, the drawing data) are mixins of the Analyser, and
+the class of each says what of the Analyser it reads.
 
 Uncertainty (1 sigma): fit standard error (with the points' spread where a
 thin object gave only a few points), road fit standard error, calibration
@@ -65,7 +67,6 @@ from arcs.pipeline.cross_check import CrossCheck
 from arcs.pipeline.details import Analysis, Details, Drawings, write_details
 from arcs.pipeline.lane_road import LaneRoad
 from arcs.pipeline.lane_search import LaneSearch, _Groups, _in_range
-from arcs.pipeline.lane_trust import LaneTrust
 from arcs.pipeline.overhead import (
     _edge_adjacent,
     _overhead_kernel,
@@ -75,8 +76,8 @@ from arcs.pipeline.overhead import (
     _set_flat,
     _Store,
 )
-from arcs.pipeline.posted import PostedSigns
-from arcs.pipeline.thin_parts import ThinParts
+from arcs.pipeline.posted import match_posted
+from arcs.pipeline.thin_parts import thin_parts
 from arcs.pipeline.types import CLS_MARKING, CLS_OVERHEAD, SensorCloud, Trajectory
 from arcs.pipeline.underside import Underside
 from arcs.pipeline.unseen_side import _beam_angles, unseen_road_sides
@@ -116,8 +117,7 @@ def _role_of(session, sid):
         return "detail"
 
 
-class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, ThinParts, LaneTrust, Drawings,
-               PostedSigns):
+class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, Drawings):
     """Streaming road / lane / structure / clearance analysis.
 
     Parameters
@@ -541,7 +541,7 @@ class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, ThinParts, LaneTrust
             det["lanes"].append(lane_det)
             road_seen[str(ln)] = seen
         entry["road_seen"] = road_seen
-        self._thin_parts(entry["lanes"], det["lanes"])
+        thin_parts(entry["lanes"], det["lanes"], self._spacing, self.sensors, self.roles, self.o)
         for le in entry["lanes"]:
             # a minimum at the floor of the search height is no underside: a
             # wall or a vehicle beside the lane, or a lane boundary metres off
@@ -585,4 +585,7 @@ class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, ThinParts, LaneTrust
         """Lateral lever of sensor k (m, vehicle y, left +)."""
         return self._lever(self.sensors[k])[1]
 
-
+    def _posted(self, structures):
+        """The session's posted clearances matched to ``structures``
+        (:func:`arcs.pipeline.posted.match_posted`)."""
+        match_posted(structures, list(getattr(self.session, "posted", []) or []), self.o)

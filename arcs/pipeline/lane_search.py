@@ -26,6 +26,8 @@ from numba import njit
 
 from arcs.pipeline import road as _road
 from arcs.pipeline.clearance_options import _opt
+from arcs.pipeline.lane_trust import lane_trust
+from arcs.pipeline.thin_parts import lowest_scans
 from arcs.pipeline.underside import _near
 
 
@@ -157,7 +159,7 @@ class LaneSearch:
     Composes the underside fits (:class:`arcs.pipeline.underside.Underside`),
     the road under the lane (:class:`arcs.pipeline.lane_road.LaneRoad`), the
     cross-check (:class:`arcs.pipeline.cross_check.CrossCheck`) and the lane's
-    trust (:class:`arcs.pipeline.lane_trust.LaneTrust`).
+    trust (:func:`arcs.pipeline.lane_trust.lane_trust`).
     """
 
     def _lane(self, sid, ln, ins, ov, s0, groups):
@@ -262,7 +264,9 @@ class LaneSearch:
                                      0.5 * abs(clr_refit - clr)))
                 clr = clr_refit
         hr_i = float(self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0])
-        scans, widths = self._lowest_scans(ln, ov, groups, i, clr, hr_i)
+        along = {k2: self._sensor_points(k2, groups, ov) for k2 in range(len(self.sensors))
+                 if groups.lane_sensor(ln, k2).size}
+        scans, widths = lowest_scans(ln, ov, i, clr, hr_i, along, self.sensors, self.roles, self._spacing, o)
         left_v = self._left_v(ov, i)
         entry = dict(lane=int(ln), clearance_m=round(float(clr), 4), uncertainty_m=round(float(unc), 4),
                      chainage_m=round(float(_s_of(ov, i)), 3),
@@ -297,7 +301,7 @@ class LaneSearch:
         r = lm.row(np.array([ov["sh"][i]]))[0]
         if ln < lm.inferred.shape[1] and (lm.inferred[r, ln - 1] or lm.inferred[r, ln]):
             entry["boundary_inferred"] = True
-        self._trust(entry, ln, r)
+        lane_trust(entry, ln, r, lm, o, bool(getattr(self.session, "road", None)), self.unseen_sides or ())
         return entry, lane_det, seen
 
     def _unc(self, role, se_fit, se_road, gap, lever_v):

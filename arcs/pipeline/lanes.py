@@ -24,7 +24,8 @@ scanner should see but does not for ``die_m`` ends.  Lines never seen are
 never invented: with no separator painted the road is one lane.
 
 The causal tracker only associates; the road frame comes from the whole
-drive at once (:func:`_bundle`, least squares over the hits of every line
+drive at once (:mod:`~arcs.pipeline.road_frame`, least squares over the
+hits of every line
 with a smooth ``d``).  With one line in view a local estimate of ``d``
 cannot tell the vehicle's drift from the line's, and the lines hidden under
 the vehicle would come back displaced after the next lane change; the joint
@@ -37,8 +38,8 @@ their entry points, in the order the Analyser calls them):
 
 - :mod:`arcs.pipeline.painted_lines`: the candidates of one profile scan,
   :func:`line_candidates`;
-- :mod:`arcs.pipeline.lane_tracking`: tracking along the drive and the road
-  frame, :func:`track_lines`;
+- :mod:`arcs.pipeline.lane_tracking`: tracking along the drive,
+  :func:`track_lines`, in the road frame (:mod:`arcs.pipeline.road_frame`);
 - :mod:`arcs.pipeline.lane_model`: the lane boundaries per cross-section,
   :class:`LaneModel`;
 - :mod:`arcs.pipeline.beside_road`: no lane beyond or through a wall,
