@@ -32,10 +32,11 @@ at the end
   - over all, the posted clearances (:mod:`~arcs.pipeline.posted`).
 
 The thin-part checks, the lane's trust and the posted clearances are
-functions of the data they are handed; the concepts that share the
-per-structure caches (the per-lane search, the underside, the road under a
-lane, the cross-check, the drawing data) are mixins of the Analyser, and
-the class of each says what of the Analyser it reads.
+functions of the data they are handed, the road under the lanes an object
+of its own (:class:`~arcs.pipeline.lane_road.LaneRoad`, ``self.road``); the
+concepts that share the per-structure caches of neighbour indices (the
+per-lane search, the underside, the cross-check, the drawing data) are
+mixins of the Analyser, and the class of each says what of it it reads.
 
 Uncertainty (1 sigma): fit standard error (with the points' spread where a
 thin object gave only a few points), road fit standard error, calibration
@@ -117,7 +118,7 @@ def _role_of(session, sid):
         return "detail"
 
 
-class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, Drawings):
+class Analyser(LaneSearch, Underside, CrossCheck, Drawings):
     """Streaming road / lane / structure / clearance analysis.
 
     Parameters
@@ -422,16 +423,13 @@ class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, Drawings):
                         left_border_v_m=lm.bounds[:, 0], inferred=lm.inferred)
 
         # ---- road model: wheel contacts over the whole drive, scanned road
-        # near the overhead points (per structure, see _road_near)
-        from scipy.spatial import cKDTree
-        self._road_all = self.rdb.finish()
+        # near the overhead points (per structure, see LaneRoad.select)
+        road_all = self.rdb.finish()
         w_sh, w_v, w_h = _road.wheel_points(self.frame, self.traj, o["track_m"])
         sig = np.concatenate(self.sig_road) if self.sig_road else np.zeros(0)
-        self.sigma_road_pt = float(np.median(sig)) if sig.size else 0.012
-        self.sigma_road_pt = max(self.sigma_road_pt, 0.002)
-        self._blind_trees = {}     # see _blind_tree
-        self.wheel_pts = (w_sh, w_v, w_h)
-        self.wheel_tree = cKDTree(np.c_[w_sh, w_v]) if w_sh.size else None
+        sigma_road_pt = float(np.median(sig)) if sig.size else 0.012
+        sigma_road_pt = max(sigma_road_pt, 0.002)
+        self.road = LaneRoad(o, lm, xs, road_all, (w_sh, w_v, w_h), sigma_road_pt, self.unseen_sides or ())
 
         # ---- structures: where the overhead points above the road lie
         # every overhead point's lane (kept with it for the measurement)
@@ -451,7 +449,7 @@ class Analyser(LaneSearch, Underside, LaneRoad, CrossCheck, Drawings):
         for k, st in enumerate(found, start=1):
             # only this structure's points and the road around it in memory
             ov = self._structure_points(st, lm)
-            self._road_near(st["start_chainage_m"], st["end_chainage_m"])
+            self.road.select(st["start_chainage_m"], st["end_chainage_m"])
             entry, det = self._measure(k, st, ov, lm, sc_sensor, sc_s)
             del ov
             self._trees = {}

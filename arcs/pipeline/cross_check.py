@@ -47,7 +47,7 @@ class CrossCheck:
             a2, se2, nn2, _ = _road.local_fit(ov["sh"][i:i + 1], ov["v"][i:i + 1], P_s, P_v, P_h, rs, rv,
                                               _opt(o, "sigma", role2), min_n=o["min_fit_pts"])
             if np.isfinite(a2[0]):
-                hr2 = self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0]
+                hr2 = self.road.at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0]
                 others[name2] = float(a2[0] - hr2)
         if len(others) >= 2:
             vals = list(others.values())

@@ -131,7 +131,7 @@ class Drawings:
         left = b[0]
         vg = np.linspace(np.nanmin(b) - 0.5, np.nanmax(b) + 0.5, 121) if np.isfinite(b).any() else \
             np.linspace(-6, 6, 121)
-        hr, hse, gap = self.road_at(np.full(vg.size, sh), vg)
+        hr, hse, gap = self.road.at(np.full(vg.size, sh), vg)
         return dict(section_chainage_m=s, section_offset_m=left - v, section_h_m=h, section_cls=cls,
                     road_offset_m=left - vg, road_h_m=hr, road_se_m=hse, road_gap_m=gap,
                     bounds_offset_m=left - b)

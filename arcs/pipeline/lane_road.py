@@ -8,8 +8,8 @@ embankment, a pier's foot), evaluated on the same plumb line
 (the blind sector: :class:`arcs.pipeline.blind_road.BlindShapes`), with the
 distance to the nearest road point or wheel track.
 
-Entry point: :meth:`LaneRoad.road_at` (``h, se, gap``), after
-:meth:`LaneRoad._road_near` for the structure.
+Entry point: :meth:`LaneRoad.at` (``h, se, gap``), after
+:meth:`LaneRoad.select` for the structure.
 """
 
 from __future__ import annotations
@@ -20,16 +20,43 @@ from arcs.pipeline import road as _road
 
 
 class LaneRoad:
-    """The road under a lane (part of :class:`arcs.pipeline.clearance.Analyser`).
+    """The road under the lanes of a drive: built once the lane model is
+    known, :meth:`select` then loads the road around one structure.
 
-    Reads the Analyser's options ``o``, ``lane_model``, ``xs_arrays``,
-    ``unseen_sides`` and the road points its ``finish`` gathered
-    (``_road_all``, ``wheel_pts``, ``wheel_tree``, ``sigma_road_pt``,
-    ``_blind_trees``); ``_road_near`` selects those around one structure.
+    Parameters
+    ----------
+    o : dict
+        The Analyser's options (``road_rad_s``, ``road_rad_v``,
+        ``anchor_beyond_m``, ``track_m``).
+    lane_model : LaneModel
+    xs : dict of arrays
+        The profile cross-sections (``sh``, ``blind_lo``, ``blind_hi``).
+    road_all : (sh, v, h)
+        The road points kept near overhead points over the whole drive.
+    wheel_pts : (sh, v, h)
+        The wheel contacts from the trajectory.
+    sigma_road_pt : float
+        A road point's noise (m).
+    unseen_sides : tuple
+        The sides the profile scanner never sees (``unseen_road_sides``).
     """
 
-    def _road_near(self, s0, s1, margin_m: float = 10.0):
-        """Road points (and their trees) around a structure; road_at reads them."""
+    def __init__(self, o, lane_model, xs, road_all, wheel_pts, sigma_road_pt, unseen_sides):
+        from scipy.spatial import cKDTree
+
+        self.o = o
+        self.lane_model = lane_model
+        self.xs_arrays = xs
+        self._road_all = road_all
+        self.sigma_road_pt = sigma_road_pt
+        self._blind_trees = {}     # see _blind_tree
+        self.wheel_pts = wheel_pts
+        w_sh, w_v = wheel_pts[0], wheel_pts[1]
+        self.wheel_tree = cKDTree(np.c_[w_sh, w_v]) if w_sh.size else None
+        self.unseen_sides = unseen_sides
+
+    def select(self, s0, s1, margin_m: float = 10.0):
+        """Road points (and their trees) around a structure; :meth:`at` reads them."""
         from scipy.spatial import cKDTree
 
         o = self.o
@@ -57,7 +84,7 @@ class LaneRoad:
         self._blind_trees.pop("side_slope", None)
 
     # ------------------------------------------------------------------
-    def road_at(self, sh, v):
+    def at(self, sh, v):
         """Road height above the path at places (sh, v): (h, se, gap).
 
         ``gap`` is the distance (m) to the nearest scanned road point; in
@@ -173,7 +200,7 @@ class LaneRoad:
         se[:, _road.OBS_SW] = np.sqrt(B["roll"] ** 2 + (s_r ** 2 + s_l ** 2) / (2 * tw) ** 2)
         return _road.BlindShapes(e_r, e_l, c_r, c_l, tw, obs, se)
 
-    def _road_top(self, sh, ln, hr_i) -> float:
+    def top(self, sh, ln, hr_i) -> float:
         """The highest road across lane ln at the cross-section sh (at
         least ``hr_i``, the road at its minimum)."""
         lm = self.lane_model
@@ -181,10 +208,10 @@ class LaneRoad:
         if b.size < ln + 1 or not (np.isfinite(b[ln - 1]) and np.isfinite(b[ln])):
             return hr_i
         vv = np.linspace(b[ln], b[ln - 1], 15)
-        hr = self.road_at(np.full(vv.size, float(sh)), vv)[0]
+        hr = self.at(np.full(vv.size, float(sh)), vv)[0]
         return float(max(hr_i, np.nanmax(hr, initial=hr_i)))
 
-    def _road_seen(self, sh, ln):
+    def seen(self, sh, ln):
         """Fraction of the lane's width with scanned road within 0.3 m (at sh)."""
         lm = self.lane_model
         r = lm.row(np.array([sh]))[0]

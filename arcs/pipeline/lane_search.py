@@ -223,7 +223,7 @@ class LaneSearch:
         best = None
         per_sensor = {}
         for k, role, ck, ck_all, a_all, se_all, thin_all in rows:
-            hr, hse, gap = self.road_at(ov["sh"][ck_all], ov["v"][ck_all])
+            hr, hse, gap = self.road.at(ov["sh"][ck_all], ov["v"][ck_all])
             clr_all = a_all - hr
             unc_all = self._unc(role, se_all, hse, gap, ov["v"][ck_all] - self._sensor_v(k))
             per_sensor[k] = (ck_all, clr_all, unc_all, gap)
@@ -254,7 +254,7 @@ class LaneSearch:
         if nn2[0] < o["sparse_pts"]:
             se2 = np.hypot(se2, np.nan_to_num(rms2))
         if np.isfinite(a2[0]) and not thin_best:
-            hr1, hse1, gap1 = self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])
+            hr1, hse1, gap1 = self.road.at(ov["sh"][i:i + 1], ov["v"][i:i + 1])
             clr_refit = float(a2[0] - hr1[0])
             # the wide window found another (higher) surface: the low spot is
             # smaller than the refit neighbourhood; keep the first fit
@@ -263,7 +263,7 @@ class LaneSearch:
                                                ov["v"][i:i + 1] - self._sensor_v(k))[0],
                                      0.5 * abs(clr_refit - clr)))
                 clr = clr_refit
-        hr_i = float(self.road_at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0])
+        hr_i = float(self.road.at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0])
         along = {k2: self._sensor_points(k2, groups, ov) for k2 in range(len(self.sensors))
                  if groups.lane_sensor(ln, k2).size}
         scans, widths = lowest_scans(ln, ov, i, clr, hr_i, along, self.sensors, self.roles, self._spacing, o)
@@ -292,8 +292,8 @@ class LaneSearch:
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
                         min_h_m=float(ov["h"][i]), min_underside_h_m=float(clr) + hr_i,
                         min_scans=scans, min_width_m=widths,
-                        min_road_top_h_m=self._road_top(ov["sh"][i], ln, hr_i))
-        seen = self._road_seen(ov["sh"][i], ln)
+                        min_road_top_h_m=self.road.top(ov["sh"][i], ln, hr_i))
+        seen = self.road.seen(ov["sh"][i], ln)
         entry["road_seen"] = seen
         # a boundary of this lane that the profile scanner never saw (it lay
         # in the blind sector under the vehicle) was inferred from the lane width
