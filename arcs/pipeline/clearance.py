@@ -31,12 +31,13 @@ at the end
     the search floor, the drawing data (:mod:`~arcs.pipeline.details`);
   - over all, the posted clearances (:mod:`~arcs.pipeline.posted`).
 
-The thin-part checks, the lane's trust and the posted clearances are
-functions of the data they are handed, the road under the lanes an object
-of its own (:class:`~arcs.pipeline.lane_road.LaneRoad`, ``self.road``); the
+The thin-part checks, the lane's trust, the cross-check, the drawing data
+and the posted clearances are functions of the data they are handed, the
+road under the lanes an object of its own
+(:class:`~arcs.pipeline.lane_road.LaneRoad`, ``self.road``); the two
 concepts that share the per-structure caches of neighbour indices (the
-per-lane search, the underside, the cross-check, the drawing data) are
-mixins of the Analyser, and the class of each says what of it it reads.
+per-lane search, the underside) are mixins of the Analyser, and the class
+of each says what of it it reads.
 
 Uncertainty (1 sigma): fit standard error (with the points' spread where a
 thin object gave only a few points), road fit standard error, calibration
@@ -64,8 +65,7 @@ from arcs.pipeline import structures as _structures
 from arcs.pipeline.beside_road import _beside_road
 from arcs.pipeline.blind_road import _blind_edges
 from arcs.pipeline.clearance_options import DEFAULTS
-from arcs.pipeline.cross_check import CrossCheck
-from arcs.pipeline.details import Analysis, Details, Drawings, write_details
+from arcs.pipeline.details import Analysis, Details, plan, section, write_details
 from arcs.pipeline.lane_road import LaneRoad
 from arcs.pipeline.lane_search import LaneSearch, _Groups, _in_range
 from arcs.pipeline.overhead import (
@@ -118,7 +118,7 @@ def _role_of(session, sid):
         return "detail"
 
 
-class Analyser(LaneSearch, Underside, CrossCheck, Drawings):
+class Analyser(LaneSearch, Underside):
     """Streaming road / lane / structure / clearance analysis.
 
     Parameters
@@ -534,7 +534,7 @@ class Analyser(LaneSearch, Underside, CrossCheck, Drawings):
                 continue
             lane_entry, lane_det, seen = res
             # the profile cross-section at this lane's minimum (for the report)
-            lane_det.update(self._section(lane_entry, ov, ins))
+            lane_det.update(section(lane_entry, self.keep, lm, self.road))
             entry["lanes"].append(lane_entry)
             det["lanes"].append(lane_det)
             road_seen[str(ln)] = seen
@@ -557,10 +557,10 @@ class Analyser(LaneSearch, Underside, CrossCheck, Drawings):
               if le.get("cross_check") and le["cross_check"]["seen_by_both"]]
         if cc:
             entry["cross_check"] = min(cc, key=lambda c: abs(c["difference_m"]))
-        det.update(self._plan(ins, ov, s0, s1))
+        det.update(plan(ins, ov, s0, s1, lm))
         if entry["lanes"]:
             best = min(entry["lanes"], key=lambda e: e["clearance_m"])
-            det["section"] = self._section(best, ov, ins)
+            det["section"] = section(best, self.keep, lm, self.road)
         return entry, det
 
 

@@ -3,7 +3,8 @@
 data per structure (plan view, clearance profiles, the profile
 cross-section at each lane's minimum) and their files.
 
-Entry point: :func:`write_details`.
+Entry points: :func:`write_details`; :func:`plan` and :func:`section`
+build the drawing data of a structure.
 """
 
 from __future__ import annotations
@@ -107,31 +108,32 @@ def _write_dir(details, d: Path, structures=None) -> None:
     (d / "structures.json").write_text(json.dumps(index, indent=1, default=_jsonable))
 
 
-class Drawings:
-    """The drawing data of a structure (part of :class:`arcs.pipeline.clearance.Analyser`)."""
 
-    def _plan(self, ins, ov, s0, s1, max_pts=20000):
-        idx = np.flatnonzero(ins)
-        if idx.size > max_pts:
-            idx = idx[:: int(np.ceil(idx.size / max_pts))]
-        lm = self.lane_model
-        rows = (lm.sh >= s0 - 5) & (lm.sh <= s1 + 5)
-        return dict(plan_s_m=_s_of(ov, idx), plan_offset_m=self._left_v(ov, idx) - ov["v"][idx],
-                    plan_clearance_m=ov["hq"][idx], plan_sensor=ov["sensor"][idx],
-                    lines_chainage_m=lm.sh[rows], lines_offset_m=lm.offsets()[rows])
+def plan(ins, ov, s0, s1, lm, max_pts=20000):
+    """A decimated plan view of a structure's points ``ins`` (at most
+    ``max_pts``) and the lane lines around it (lane model ``lm``)."""
+    idx = np.flatnonzero(ins)
+    if idx.size > max_pts:
+        idx = idx[:: int(np.ceil(idx.size / max_pts))]
+    rows = (lm.sh >= s0 - 5) & (lm.sh <= s1 + 5)
+    return dict(plan_s_m=_s_of(ov, idx), plan_offset_m=lm.lane_of(np.asarray(ov["sh"])[idx], np.asarray(ov["v"])[idx])[1] - ov["v"][idx],
+                plan_clearance_m=ov["hq"][idx], plan_sensor=ov["sensor"][idx],
+                lines_chainage_m=lm.sh[rows], lines_offset_m=lm.offsets()[rows])
 
-    def _section(self, best, ov, ins):
-        """The profile cross-section nearest the structure's lowest lane minimum."""
-        if not len(self.keep):
-            return {}
-        sh, s, v, h, cls = self.keep.nearest(best["chainage_m"])
-        lm = self.lane_model
-        r = lm.row(np.array([sh]))[0]
-        b = lm.bounds[r]
-        left = b[0]
-        vg = np.linspace(np.nanmin(b) - 0.5, np.nanmax(b) + 0.5, 121) if np.isfinite(b).any() else \
-            np.linspace(-6, 6, 121)
-        hr, hse, gap = self.road.at(np.full(vg.size, sh), vg)
-        return dict(section_chainage_m=s, section_offset_m=left - v, section_h_m=h, section_cls=cls,
-                    road_offset_m=left - vg, road_h_m=hr, road_se_m=hse, road_gap_m=gap,
-                    bounds_offset_m=left - b)
+def section(best, keep, lm, road):
+    """The profile cross-section nearest the minimum ``best`` (a lane entry)
+    among the scans ``keep`` (:class:`arcs.pipeline.overhead._ScanKeep`),
+    with the lane boundaries (``lm``) and the road under it (``road``:
+    :class:`arcs.pipeline.lane_road.LaneRoad`)."""
+    if not len(keep):
+        return {}
+    sh, s, v, h, cls = keep.nearest(best["chainage_m"])
+    r = lm.row(np.array([sh]))[0]
+    b = lm.bounds[r]
+    left = b[0]
+    vg = np.linspace(np.nanmin(b) - 0.5, np.nanmax(b) + 0.5, 121) if np.isfinite(b).any() else \
+        np.linspace(-6, 6, 121)
+    hr, hse, gap = road.at(np.full(vg.size, sh), vg)
+    return dict(section_chainage_m=s, section_offset_m=left - v, section_h_m=h, section_cls=cls,
+                road_offset_m=left - vg, road_h_m=hr, road_se_m=hse, road_gap_m=gap,
+                bounds_offset_m=left - b)

@@ -26,6 +26,7 @@ from numba import njit
 
 from arcs.pipeline import road as _road
 from arcs.pipeline.clearance_options import _opt
+from arcs.pipeline.cross_check import cross_check
 from arcs.pipeline.lane_trust import lane_trust
 from arcs.pipeline.thin_parts import lowest_scans
 from arcs.pipeline.underside import _near
@@ -158,7 +159,7 @@ class LaneSearch:
 
     Composes the underside fits (:class:`arcs.pipeline.underside.Underside`),
     the road under the lane (:class:`arcs.pipeline.lane_road.LaneRoad`), the
-    cross-check (:class:`arcs.pipeline.cross_check.CrossCheck`) and the lane's
+    cross-check (:func:`arcs.pipeline.cross_check.cross_check`) and the lane's
     trust (:func:`arcs.pipeline.lane_trust.lane_trust`).
     """
 
@@ -273,7 +274,8 @@ class LaneSearch:
                      from_start_m=round(round(float(_s_of(ov, i)), 3) - round(s0, 3), 3),
                      offset_from_left_border_m=round(float(left_v - ov["v"][i]), 3), sensor=name)
         # cross-check: the other scanner's fit at the same place
-        cc = self._cross_check(fits, k, i, clr, ov)
+        along_k = {k2: self._trees[("along", k2)][1] for k2 in fits}
+        cc = cross_check(fits, k, i, clr, ov, self.sensors, self.roles, along_k, self.road, o)
         if cc is not None:
             entry["cross_check"] = cc
         # the clearance profile along the structure (per chainage bin, lowest fitted)
