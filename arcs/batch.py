@@ -1,6 +1,6 @@
 """``arcs batch``: process many sessions on Dask distributed.
 
-Each session is processed by :func:`arcs.pipeline.process.process_session`
+Each session is processed by :func:`arcs.survey.process_session`
 on a Dask worker (a :class:`distributed.LocalCluster` on the loopback
 interface by default, or an existing scheduler given by address), into
 ``OUT/<session folder name>/``.  Afterwards a network summary is written:
@@ -44,7 +44,8 @@ class BatchResult:
 def _process_one(session_dir: str, out_dir: str, options: dict) -> BatchResult:
     """Worker task: process one session; user errors become a failed result."""
     from arcs.pipeline.memory import tune_for_streaming
-    from arcs.pipeline.process import ProcessOptions, process_session
+    from arcs.pipeline.process import ProcessOptions
+    from arcs.survey import process_session
 
     tune_for_streaming()
     try:

@@ -24,7 +24,7 @@ COMMANDS = {
     "inspect": ("arcs.inspect", "inspect_cmd", "Summarise the streams of a session."),
     "decode": ("arcs.io.decode", "decode_cmd", "Decode one .rec stream to CSV or Parquet."),
     "simulate": ("arcs.sim.cli", "simulate_cmd", "Simulate a survey session from a scene."),
-    "process": ("arcs.pipeline.cli", "process_cmd", "Process a session into clearances."),
+    "process": ("arcs.survey", "process_cmd", "Process a session into clearances."),
     "report": ("arcs.report.cli", "report_cmd", "Re-render the report of a processed folder."),
     "export-mat": ("arcs.report.cli", "export_mat_cmd", "Write scans and results to MATLAB .mat."),
     "batch": ("arcs.batch", "batch_cmd", "Process many sessions on Dask."),

@@ -30,7 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
 import json, sys, time
-from arcs.pipeline.process import ProcessOptions, process_session
+from arcs.pipeline.process import ProcessOptions
+from arcs.survey import process_session
 t = time.perf_counter()
 r = process_session(sys.argv[1], sys.argv[2], ProcessOptions(report=True, pdf=True, quiet=True,
                     chunk_seconds=float(sys.argv[3])))

@@ -38,7 +38,8 @@ def _arcs(capsys, *args) -> tuple[int, str]:
 
 
 def _process(session: Path, out: Path, **kw):
-    from arcs.pipeline.process import ProcessOptions, process_session
+    from arcs.pipeline.process import ProcessOptions
+    from arcs.survey import process_session
 
     return process_session(session, out, ProcessOptions(pdf=False, quiet=True, **kw))
 

@@ -79,7 +79,7 @@ CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lan
 
 @dataclass
 class ProcessOptions:
-    """Options of ``arcs process`` (see :mod:`arcs.pipeline.cli`)."""
+    """Options of ``arcs process`` (see :mod:`arcs.survey`)."""
 
     points: bool = False                # write points.parquet
     pdf: bool = True                    # report.pdf (with the report)
@@ -214,7 +214,7 @@ def _scan_chunks(path, chunk_scans: int, sensor_id: str | None = None, skip_empt
     read from where ``index``, the file's ``read_sick_index``, found them),
     or a ``.mat`` recording (docs/MATLAB.md) in one piece."""
     if Path(path).suffix.lower() == ".mat":
-        from arcs.report.matlab import read_mat_scanset
+        from arcs.io.matlab import read_mat_scanset
 
         return iter([read_mat_scanset(path, sensor_id)])
     from arcs.io.sick import iter_sick
@@ -380,7 +380,7 @@ def _scan_index(path: Path, sensor_id: str, on_chunk=None, chunk_scans: int = 40
     ``.mat`` recording (docs/MATLAB.md).  ``on_chunk`` (``.rec`` only) gets
     every decoded chunk with its beams (see ``read_sick_index``)."""
     if Path(path).suffix.lower() == ".mat":
-        from arcs.report.matlab import mat_scan_index, read_mat_scanset
+        from arcs.io.matlab import mat_scan_index, read_mat_scanset
 
         return mat_scan_index(read_mat_scanset(path, sensor_id))
     from arcs.io.sick import read_sick_index
@@ -568,7 +568,8 @@ def _model_keep(chain, spacing):
     return keep
 
 
-def process_session(session_dir, out_dir, options: ProcessOptions | None = None) -> ProcessResult:
+def process_session(session_dir, out_dir, options: ProcessOptions | None = None,
+                    writers=()) -> ProcessResult:
     """Process one session folder into a results folder (contract section 2).
 
     Parameters
@@ -579,6 +580,12 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
         Output folder; refused when it already holds results unless
         ``options.force``.
     options : ProcessOptions
+    writers : sequence of callables ``writer(out_dir, hook_options, timings)``
+        Run in order after results.json is written, inside the run: a
+        failure leaves INCOMPLETE.txt as any other, and the seconds a writer
+        puts in ``timings`` (a dict) join the stage timings of quality.json.
+        ``arcs process`` passes the report's (:func:`arcs.survey.process_session`);
+        the pipeline itself never imports :mod:`arcs.report`.
 
     Returns
     -------
@@ -600,7 +607,7 @@ def process_session(session_dir, out_dir, options: ProcessOptions | None = None)
     marker.write_text(f"arcs process {session.folder} started {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}"
                       " and has not finished: the files in this folder are not a complete result.\n")
     try:
-        res = _process(session, out, opts, t_start, timer)
+        res = _process(session, out, opts, t_start, timer, tuple(writers))
     except BaseException as err:
         _failed(out, marker, err)
         raise
@@ -619,7 +626,7 @@ def _failed(out: Path, marker: Path, err: BaseException) -> None:
             fh.write(f"It failed: {type(err).__name__}: {err}\n")
 
 
-def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -> ProcessResult:
+def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer, writers=()) -> ProcessResult:
     from arcs import __version__
 
     g = _global_pass(session, opts, timer)
@@ -640,7 +647,7 @@ def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -
         analyser = clearance.Analyser(session, traj, hook_opts)
     elif clearance is not None:
         log.warning("arcs.pipeline.clearance has no Analyser: structures skipped")
-    models = _optional("arcs.report.models")
+    models = _optional("arcs.io.models")
 
     # global windows on the host timeline
     t_lo = min(float(ts[0]) for ts in g["t_scan"].values())
@@ -829,17 +836,13 @@ def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer) -
     _write_text(out / "results.json", json.dumps(results, indent=1))
     timer.add("results", t)
 
-    if opts.report:
-        rep = _optional("arcs.report")
-        if rep is not None and hasattr(rep, "write_report"):
-            rt = {}
-            rep.write_report(out, hook_opts, timings=rt)
-            for k, v in rt.items():         # report, pdf, las (model.las)
-                timer.t[k] = timer.t.get(k, 0.0) + v
-        else:
-            log.warning("arcs.report.write_report is not available: no report written")
+    for write in writers:
+        rt = {}
+        write(out, hook_opts, rt)
+        for k, v in rt.items():         # the report's: report, pdf, las (model.las)
+            timer.t[k] = timer.t.get(k, 0.0) + v
     timer.add("total", t_start)
-    if opts.report:
+    if writers:
         # quality.json with the report's stages too (it was written before them)
         quality["timings"] = {k: round(v, 4) for k, v in timer.t.items()}
         (out / "quality.json").write_text(json.dumps(jsonable(quality), indent=1))

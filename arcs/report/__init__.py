@@ -83,7 +83,7 @@ def write_report(out_dir, options: ReportOptions | None = None, *, timings: dict
         log.warning("%s", w)
     written = {}
     if opts.las:
-        from arcs.report.models import ply_to_las
+        from arcs.io.models import ply_to_las
 
         ply, las = out / "model.ply", out / "model.las"
         if ply.is_file() and (not las.is_file() or las.stat().st_mtime < ply.stat().st_mtime):
@@ -91,7 +91,7 @@ def write_report(out_dir, options: ReportOptions | None = None, *, timings: dict
             ply_to_las(ply, las)
             written["las"] = las
             t = _lap(timings, "las", t)
-    from arcs.report.models import atomic_write_text, partial_path
+    from arcs.io.models import atomic_write_text, partial_path
 
     html = render_html(survey, opts, medium="screen")
     written["html"] = atomic_write_text(out / "report.html", html)

@@ -17,7 +17,8 @@ from .test_browser import CHROMIUM, _chromium, _console_errors
 
 @pytest.fixture(scope="module")
 def processed(sample_session, tmp_path_factory):
-    from arcs.pipeline.process import ProcessOptions, process_session
+    from arcs.pipeline.process import ProcessOptions
+    from arcs.survey import process_session
 
     out = tmp_path_factory.mktemp("sample") / "out"
     process_session(sample_session, out, ProcessOptions(quiet=True))

@@ -1,5 +1,14 @@
-"""``arcs process SESSION --out DIR``: parse the options and call
-:func:`arcs.pipeline.process.process_session`."""
+"""``arcs process SESSION --out DIR``: the survey of one session, composed.
+
+The pipeline (:func:`arcs.pipeline.process.process_session`: readers, stages,
+results.json, clearances.csv, model.ply) and then the report
+(:func:`arcs.report.write_report`: report.html, report.pdf, model.las) in the
+same output folder.  The composition lives here, outside both packages, so
+that :mod:`arcs.pipeline` imports nothing from :mod:`arcs.report`.  The report
+runs inside the pipeline's run (as one of its ``writers``): a failed report
+leaves INCOMPLETE.txt like any failed stage, and its timings go to
+quality.json beside the stages'.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +16,27 @@ import errno as _errno
 
 import click
 
-__all__ = ["process_cmd"]
+__all__ = ["process_session", "write_report", "process_cmd"]
 
 _ENV_ERRNOS = {_errno.ENOSPC, _errno.EDQUOT, _errno.EROFS, _errno.EACCES, _errno.EIO, _errno.ENOENT}
+
+
+def write_report(out_dir, hook_options: dict, timings: dict) -> None:
+    """The report of a processed folder (a ``writer`` of
+    :func:`arcs.pipeline.process.process_session`)."""
+    from arcs.report import write_report as _write_report
+
+    _write_report(out_dir, hook_options, timings=timings)
+
+
+def process_session(session_dir, out_dir, options=None):
+    """:func:`arcs.pipeline.process.process_session`, then the report when
+    ``options.report`` (the default): what ``arcs process`` does."""
+    from arcs.pipeline.process import ProcessOptions
+    from arcs.pipeline.process import process_session as _process_session
+
+    opts = options or ProcessOptions()
+    return _process_session(session_dir, out_dir, opts, writers=(write_report,) if opts.report else ())
 
 
 @click.command("process")
@@ -39,7 +66,7 @@ def process_cmd(ctx, session, out, points, no_pdf, no_report, chunk_seconds, no_
     """Process a recorded SESSION folder into clearances, a 3D model and a report."""
     from arcs.errors import ArcsError
     from arcs.pipeline.memory import tune_for_streaming
-    from arcs.pipeline.process import ProcessOptions, process_session
+    from arcs.pipeline.process import ProcessOptions
 
     tune_for_streaming()
     quiet = quiet or bool((ctx.obj or {}).get("quiet"))
