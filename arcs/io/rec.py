@@ -16,317 +16,64 @@ Reading is tolerant where the contract says so: a truncated last record is
 ignored with a warning; a record whose CRC fails is skipped and counted, and
 the caller is told (``Record.after_gap``) so that a protocol framer can
 resynchronise after it.
+
+The modules of the format: this one reads (:class:`RecReader`,
+:func:`read_rec`, :func:`iter_rec_blocks`); :mod:`arcs.io.rec_format` holds
+the constants, types and header parser, :mod:`arcs.io.rec_walk` the
+compiled record walk, :mod:`arcs.io.rec_writer` the writer.  Every public
+name is importable from here.
 """
 
 from __future__ import annotations
 
 import ctypes
-import gc
-import json
 import logging
 import mmap
 import os
-import re
-import struct
 import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass, field
-from itertools import compress
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from arcs.errors import RecError
+from arcs.io.rec_format import (
+    _FILE_HEAD,
+    _REC_HEAD,
+    MAGIC,
+    MAX_PAYLOAD,
+    CrcMemo,
+    Record,
+    RecStats,
+    _crc32,
+    _parse_header,
+)
+from arcs.io.rec_walk import (
+    _BADLEN,
+    _BLOCK_BYTES,
+    _CRC_T,
+    _EOF,
+    _MORE,
+    _NO_LIMIT,
+    _NO_TIME,
+    _PAST,
+    _SHORT,
+    _SMALL_RECORD,
+    _cat,
+    _collect,
+    _crc_nb,
+    _finish,
+    _joined,
+    _Run,
+    _views,
+    _walk_nb,
+)
+from arcs.io.rec_writer import RecWriter
 
 __all__ = ["MAGIC", "MAX_PAYLOAD", "Record", "RecStats", "CrcMemo", "RecReader", "RecWriter",
            "read_rec", "iter_rec_blocks"]
 
 log = logging.getLogger(__name__)
-
-try:
-    # ISA-L's CRC-32 is the same function as zlib's (same polynomial, same
-    # result), computed with carry-less multiplication: about twice as fast
-    # per record here as zlib 1.2's, and the CRC is the bulk of an index pass
-    from isal.isal_zlib import crc32 as _crc32
-except ImportError:  # pragma: no cover - depends on the environment
-    _crc32 = zlib.crc32
-
-MAGIC = b"ARCSREC1"
-MAX_PAYLOAD = 16 * 1024 * 1024
-# magic, header length (u32 LE)
-_FILE_HEAD = struct.Struct("<8sI")
-# t_ns (i64 LE), len (u32 LE), crc (u32 LE)
-_REC_HEAD = struct.Struct("<qII")
-
-
-@dataclass(frozen=True)
-class Record:
-    """One recv() chunk.
-
-    ``offset`` is the byte offset of the record header in the file;
-    ``after_gap`` is True when one or more records before this one were
-    skipped (CRC failure), so the protocol stream is discontinuous here.
-    """
-
-    t_ns: int
-    payload: bytes
-    offset: int
-    after_gap: bool = False
-
-
-@dataclass(frozen=True)
-class CrcMemo:
-    """The CRC verdicts of a pass over a ``.rec`` file, so that a later pass
-    over the same, unchanged file need not compute them again.
-
-    Records whose header starts before ``checked_to`` were checked; their
-    failures are at the file offsets ``failures``.  ``size`` and
-    ``mtime_ns`` identify the file as it was: a reader given a memo of a
-    file that has changed since ignores it.
-    """
-
-    size: int
-    mtime_ns: int
-    checked_to: int
-    failures: np.ndarray         # int64 file offsets of the records whose CRC failed
-
-
-@dataclass
-class RecStats:
-    """What reading a ``.rec`` file met."""
-
-    records: int = 0
-    payload_bytes: int = 0
-    crc_failures: int = 0
-    crc_failure_offsets: list[int] = field(default_factory=list)
-    truncated_tail_bytes: int = 0
-    bad_length_at: int | None = None
-    resyncs: int = 0                 # times the record framing was searched for again
-    resync_skipped_bytes: int = 0    # file bytes skipped by those searches
-    # host times out of order (contract 1.1: a monotonic clock): good records
-    # stamped before the latest one seen, and records stamped exactly as the
-    # one before (the same recv() written twice); first file offset of each
-    time_back_records: int = 0
-    time_back_at: int | None = None
-    time_back_max_s: float = 0.0
-    time_repeat_records: int = 0
-    time_repeat_at: int | None = None
-
-    def time_order_problem(self, path) -> str | None:
-        """A sentence naming what is wrong with this stream's host times
-        when too many records are out of order to be a glitch (more than
-        1 % of the records and more than 2 of them go back, or more than
-        10 % repeat the time of the one before), else None.  One odd stamp
-        (a clock glitch, a host time of 0) is not a problem, nor a few
-        recv() chunks stamped alike."""
-        n = max(1, self.records)
-        lim = max(2, n // 100)
-        if self.time_back_records > lim:
-            return (f"{path}: host times go backwards in {self.time_back_records} of {n} records "
-                    f"(first at offset {self.time_back_at}, by up to {self.time_back_max_s:.3f} s): "
-                    "the recording clock was set back or records are out of order")
-        if self.time_repeat_records > max(lim, n // 10):
-            return (f"{path}: {self.time_repeat_records} of {n} records repeat the host time of the "
-                    f"record before (first at offset {self.time_repeat_at}): records written twice?")
-        return None
-
-
-# -- reading ---------------------------------------------------------------
-# Records are walked in large blocks of the file: a numba loop reads the
-# headers of every whole record in the block, zlib checks the payload CRCs
-# (C speed, one call per record on a memoryview: no copy), and the good
-# payloads are joined into the output with one copy.  read_rec and
-# blocks() map the file (no read copy; blocks() drops each block's pages once
-# it is cut, so memory stays bounded); Record iteration and read_block read
-# into one reused window.  Everything that is not a good record
-# (CRC failure, corrupt length, truncated tail) leaves the fast loop and is
-# handled exactly as the contract says by the slow paths below.
-
-_BLOCK_BYTES = 8 << 20          # default read window of the file
-_NO_LIMIT = 1 << 62
-_NO_TIME = -(1 << 63)
-_HEADER_DEPTH = 32              # nesting of the JSON header's arrays/objects
-_HEADER_DIGITS = 40             # digits of an integer in the JSON header
-
-# how _walk_nb stopped
-_EOF = 0      # at the end of the file
-_MORE = 1     # the next record does not fit in the window: read more
-_LIMIT = 2    # the payload limit was reached
-_SHORT = 3    # fewer than 16 bytes left at the end of the file
-_BADLEN = 4   # record length outside 1 .. MAX_PAYLOAD
-_PAST = 5     # record runs past the end of the file
-
-
-@numba.njit(cache=True, nogil=True)
-def _walk_nb(buf, bstart, at_eof, pos, limit, offs, lens, ts, crcs):  # pragma: no cover - compiled
-    """Walk the record headers in ``buf`` (file bytes ``bstart ..``) from
-    file offset ``pos``; store offset, length, time and CRC of every whole
-    record.  Returns (records, stop offset, status, length or bytes needed,
-    t_ns of the header at the stop)."""
-    bend = bstart + buf.size
-    k = 0
-    total = 0
-    while True:
-        if pos == bend and at_eof:
-            return k, pos, _EOF, 0, 0
-        if pos + 16 > bend:
-            return k, pos, (_SHORT if at_eof else _MORE), 16, 0
-        i = pos - bstart
-        t = np.int64(0)
-        for b in range(8):
-            t |= np.int64(buf[i + b]) << np.int64(8 * b)
-        n = np.int64(buf[i + 8]) | (np.int64(buf[i + 9]) << 8) | \
-            (np.int64(buf[i + 10]) << 16) | (np.int64(buf[i + 11]) << 24)
-        c = np.int64(buf[i + 12]) | (np.int64(buf[i + 13]) << 8) | \
-            (np.int64(buf[i + 14]) << 16) | (np.int64(buf[i + 15]) << 24)
-        if n < 1 or n > MAX_PAYLOAD:
-            return k, pos, _BADLEN, n, t
-        if pos + 16 + n > bend:
-            return k, pos, (_PAST if at_eof else _MORE), 16 + n, t
-        offs[k] = pos
-        lens[k] = n
-        ts[k] = t
-        crcs[k] = c
-        k += 1
-        pos += 16 + n
-        total += n
-        if total >= limit:
-            return k, pos, _LIMIT, 0, 0
-
-
-def _crc_tables() -> np.ndarray:
-    """Slicing-by-8 tables of the CRC-32 that zlib.crc32 computes."""
-    t = np.zeros((8, 256), np.uint32)
-    c = np.arange(256, dtype=np.uint32)
-    for _ in range(8):
-        c = np.where(c & 1, (c >> 1) ^ np.uint32(0xEDB88320), c >> 1).astype(np.uint32)
-    t[0] = c
-    for k in range(1, 8):
-        t[k] = (t[k - 1] >> 8) ^ t[0][t[k - 1] & 0xFF]
-    return t
-
-
-_CRC_T = _crc_tables()
-# below this mean payload size a run's CRCs and payloads are handled by the
-# compiled loops below: zlib's per-call overhead and one memoryview per
-# record cost more than the bytes (an IMU sends ~100-byte records)
-_SMALL_RECORD = 512
-
-
-@numba.njit(cache=True, nogil=True)
-def _crc_nb(buf, rel, lens, T, out):  # pragma: no cover - compiled
-    """out[i] = zlib.crc32(buf[rel[i]:rel[i] + lens[i]]), slicing by 8."""
-    for r in range(rel.shape[0]):
-        c = np.uint32(0xFFFFFFFF)
-        p = rel[r]
-        e = p + lens[r]
-        while p + 8 <= e:
-            lo = c ^ (np.uint32(buf[p]) | (np.uint32(buf[p + 1]) << 8) |
-                      (np.uint32(buf[p + 2]) << 16) | (np.uint32(buf[p + 3]) << 24))
-            c = (T[7, lo & 0xFF] ^ T[6, (lo >> 8) & 0xFF] ^ T[5, (lo >> 16) & 0xFF] ^ T[4, lo >> 24] ^
-                 T[3, buf[p + 4]] ^ T[2, buf[p + 5]] ^ T[1, buf[p + 6]] ^ T[0, buf[p + 7]])
-            p += 8
-        while p < e:
-            c = T[0, (c ^ buf[p]) & 0xFF] ^ (c >> 8)
-            p += 1
-        out[r] = np.int64(c ^ np.uint32(0xFFFFFFFF))
-
-
-@numba.njit(cache=True, nogil=True)
-def _gather_nb(buf, rel, lens, out):  # pragma: no cover - compiled
-    o = 0
-    for r in range(rel.shape[0]):
-        n = lens[r]
-        out[o:o + n] = buf[rel[r]:rel[r] + n]
-        o += n
-
-
-class _Raw:
-    """Payloads still in the read window: ``buf[rel[i]:rel[i] + lens[i]]``."""
-
-    __slots__ = ("buf", "rel", "lens")
-
-    def __init__(self, buf, rel, lens):
-        self.buf, self.rel, self.lens = buf, rel, lens
-
-    def tobytes(self) -> bytes:
-        out = bytearray(int(self.lens.sum()))
-        _gather_nb(self.buf, self.rel, self.lens, np.frombuffer(out, np.uint8))
-        return bytes(out)
-
-
-def _joined(items: list, prefix: bytes = b"") -> bytes:
-    """``prefix`` and the payloads of one part (memoryviews or bytes, or one
-    _Raw) as bytes."""
-    if len(items) == 1 and isinstance(items[0], _Raw):
-        return prefix + items[0].tobytes() if prefix else items[0].tobytes()
-    return b"".join([prefix, *items]) if prefix else b"".join(items)
-
-
-@dataclass
-class _Run:
-    """Consecutive records walked in one window of the file."""
-
-    views: list | None     # memoryview of each payload in the window (None: small records,
-                           # see payloads())
-    lens: np.ndarray       # payload lengths
-    t_ns: np.ndarray
-    offs: np.ndarray       # file offset of each record header
-    good: np.ndarray       # bool: CRC passed
-    after_gap: np.ndarray  # bool: records were skipped just before this one
-    buf: np.ndarray | None = None   # the window, and each payload's offset in it
-    rel: np.ndarray | None = None
-
-    def payloads(self) -> list:
-        """A memoryview of each payload."""
-        if self.views is None:
-            self.views = _views(self.buf, self.rel, self.lens)
-        return self.views
-
-
-def _views(buf, rel, lens) -> list:
-    mv = memoryview(buf)
-    # memoryviews are tracked by the cyclic GC: creating many triggers
-    # collections that walk all of them (quadratic); they hold no cycles
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        return [mv[a:b] for a, b in zip(rel.tolist(), (rel + lens).tolist(), strict=True)]
-    finally:
-        if gc_was:
-            gc.enable()
-
-
-def _parse_header(raw: bytes, path) -> dict:
-    """The JSON header, bounded: at most _HEADER_DEPTH levels of nesting and
-    _HEADER_DIGITS digits per integer (a corrupt header must not take the
-    reader into deep recursion or huge integers)."""
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise RecError(f"{path}: corrupt JSON header at offset {12 + err.start}: not UTF-8") from None
-    # nesting outside strings: brackets after the strings are blanked
-    bare = np.frombuffer(_JSON_STRING.sub('""', text).encode("utf-8"), np.uint8)
-    depth = np.cumsum((bare == 0x5B).astype(np.int64) + (bare == 0x7B) - (bare == 0x5D) - (bare == 0x7D))
-    if depth.size and depth.max() > _HEADER_DEPTH:
-        raise RecError(f"{path}: corrupt JSON header at offset 12: nested deeper than "
-                       f"{_HEADER_DEPTH} levels")
-
-    def parse_int(s):
-        if len(s.lstrip("-")) > _HEADER_DIGITS:
-            raise ValueError(f"an integer of {len(s)} digits")
-        return int(s)
-
-    try:
-        return json.loads(text, parse_int=parse_int)
-    except json.JSONDecodeError as err:
-        raise RecError(f"{path}: corrupt JSON header at offset {12 + err.pos}: {err.msg}") from None
-    except (ValueError, RecursionError) as err:
-        raise RecError(f"{path}: corrupt JSON header at offset 12: {err}") from None
-
-
-_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
 
 
 class RecReader:
@@ -801,39 +548,6 @@ class RecReader:
         self.close()
 
 
-def _cat(parts: list[np.ndarray]) -> np.ndarray:
-    return np.concatenate(parts).astype(np.int64, copy=False) if parts else np.zeros(0, np.int64)
-
-
-def _collect(run: _Run, opos: int, parts: list) -> int:
-    """Append to ``parts`` the run's good payloads (memoryviews) and their
-    ends, times and gaps as offsets from ``opos``, and their file offsets;
-    return the bytes added."""
-    g = run.good
-    if g.all():
-        lens, after_gap, t_ns, offs = run.lens, run.after_gap, run.t_ns, run.offs
-        views = [_Raw(run.buf, run.rel, lens)] if run.views is None else run.views
-    else:
-        lens, after_gap, t_ns, offs = run.lens[g], run.after_gap[g], run.t_ns[g], run.offs[g]
-        views = [_Raw(run.buf, run.rel[g], lens)] if run.views is None else \
-            list(compress(run.views, g.tolist()))
-    if not lens.size:
-        return 0
-    e = opos + np.cumsum(lens)
-    parts.append((views, e, t_ns, (e - lens)[after_gap], offs + _REC_HEAD.size))
-    return int(e[-1]) - opos
-
-
-def _finish(parts: list, prefix: bytes = b"") -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray]:
-    if len(parts) == 1:
-        data = _joined(parts[0][0], prefix)
-    else:
-        data = b"".join([prefix] + [v.tobytes() if isinstance(v, _Raw) else v
-                                    for p in parts for v in p[0]])
-    return (data, _cat([p[1] for p in parts]), _cat([p[2] for p in parts]),
-            _cat([p[3] for p in parts]))
-
-
 def read_rec(path: str | os.PathLike) -> tuple[dict, bytes, np.ndarray, np.ndarray, np.ndarray, RecStats]:
     """Read a whole ``.rec`` file at once.
 
@@ -874,55 +588,3 @@ def iter_rec_blocks(path: str | os.PathLike, block_bytes: int = _BLOCK_BYTES
     with RecReader(path, block_bytes=max(_BLOCK_BYTES, int(block_bytes))) as rd:
         for data, ends, t_ns, gaps in rd.blocks(block_bytes):
             yield rd.header, data, ends, t_ns, gaps, rd.stats
-
-
-class RecWriter:
-    """Write a ``.rec`` file.
-
-    Parameters
-    ----------
-    path
-        The file to create.  An existing file is never overwritten
-        (``FileExistsError``) unless ``overwrite=True``.
-    sensor, kind, source
-        Header fields; ``extra`` adds more header fields.
-
-    ``write(t_ns, payload)`` appends one record; ``flush()`` pushes to the
-    OS; ``sync()`` also fsyncs.
-    """
-
-    def __init__(self, path: str | os.PathLike, sensor: str, kind: str, source: str = "",
-                 *, extra: dict | None = None, overwrite: bool = False):
-        self.path = Path(path)
-        header = {"sensor": sensor, "kind": kind, "source": source, **(extra or {})}
-        raw = json.dumps(header, sort_keys=True).encode("utf-8")
-        self._f = open(self.path, "wb" if overwrite else "xb")
-        self._f.write(_FILE_HEAD.pack(MAGIC, len(raw)) + raw)
-        self.records = 0
-        self.bytes = 0
-
-    def write(self, t_ns: int, payload: bytes) -> None:
-        n = len(payload)
-        if not 1 <= n <= MAX_PAYLOAD:
-            raise ValueError(f"payload length {n} outside 1..{MAX_PAYLOAD}")
-        self._f.write(_REC_HEAD.pack(int(t_ns), n, zlib.crc32(payload)) + payload)
-        self.records += 1
-        self.bytes += n
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def sync(self) -> None:
-        self._f.flush()
-        os.fsync(self._f.fileno())
-
-    def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._f.close()
-
-    def __enter__(self) -> RecWriter:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
