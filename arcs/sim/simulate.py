@@ -24,8 +24,8 @@ from scipy.spatial.transform import Rotation
 
 from arcs.errors import ConfigError
 from arcs.io import can as can_io
-from arcs.io.sick import encode_scans
-from arcs.io.xsens import encode_mtdata2_many
+from arcs.io.sick_encode import encode_scans
+from arcs.io.xsens_encode import encode_mtdata2_many
 from arcs.session import rot_rpy
 from arcs.sim.motion import DT, compute_drive
 from arcs.sim.scanner import MIX_SCANNED_K, ScannerSpec, simulate_chunk

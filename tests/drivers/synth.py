@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from arcs.io.rec import RecWriter
-from arcs.io.sick import encode_scans
-from arcs.io.xsens import encode_mtdata2_many
+from arcs.io.sick_encode import encode_scans
+from arcs.io.xsens_encode import encode_mtdata2_many
 
 T0_NS = 1_700_000_000_000_000_000
 

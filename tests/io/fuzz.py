@@ -212,7 +212,7 @@ def run_rec(data: bytes) -> None:
 # CoLa-B / LMDscandata -------------------------------------------------------
 
 def _scans(rng) -> bytes:
-    from arcs.io.sick import encode_scans
+    from arcs.io.sick_encode import encode_scans
 
     s, b = int(rng.integers(1, 4)), int(rng.integers(1, 40))
     kw = {}

@@ -66,7 +66,7 @@ def build_session(folder: Path, duration=25.0, seed=0, profile=PROFILE, detail=D
     """Write the synthetic session into ``folder`` (also used by bench/bench_pipeline.py)."""
     from arcs.io.can import load_dbc, tpms_frames, wheel_pulse_frames, write_candump
     from arcs.io.rec import RecWriter
-    from arcs.io.sick import encode_scans
+    from arcs.io.sick_encode import encode_scans
     from arcs.io.xsens import encode_mtdata2_many
 
     rng = np.random.default_rng(seed)

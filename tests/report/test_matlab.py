@@ -99,7 +99,7 @@ def test_export_results(tmp_path):
 def _session(tmp_path, s=60):
     """A minimal session: one LMS111-like stream and an IMU, encoded with arcs.io."""
     from arcs.io.rec import RecWriter
-    from arcs.io.sick import encode_scans
+    from arcs.io.sick_encode import encode_scans
     from arcs.io.xsens import encode_mtdata2_many
 
     sd = tmp_path / "ses"
