@@ -6,6 +6,9 @@ read with one structured dtype (:class:`~arcs.io.sick_types.Layout`), with no
 per-beam Python loop.  :class:`_Decoder` carries the state across the chunks
 of a stream (the framer's tail, counter unwrapping, the ScanMap being built).
 The public readers built on it are in :mod:`arcs.io.sick`.
+
+(About 700 lines: the walk, the ScanMap the index pass builds and the
+stateful decoder share their kernels and are one concept, the decoding.)
 """
 
 from __future__ import annotations

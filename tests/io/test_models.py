@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from arcs.errors import ArcsError
-from arcs.report.models import LasWriter, PlyWriter, las_classes, read_ply, write_las, write_ply
+from arcs.io.models import LasWriter, PlyWriter, las_classes, read_ply, write_las, write_ply
 
 
 def _cloud(n, seed=0):
@@ -75,7 +75,7 @@ def test_las_chunks_read_back(tmp_path):
 
 
 def test_unix_to_adjusted_gps_leap_seconds():
-    from arcs.report.models import unix_to_adjusted_gps
+    from arcs.io.models import unix_to_adjusted_gps
 
     # 2017-01-01T00:00:00Z: GPS-UTC became 18 s at that instant (17 s just before)
     t = 1483228800.0
@@ -98,7 +98,7 @@ def test_write_las_one_shot_and_errors(tmp_path):
 
 def test_ply_to_las(tmp_path):
     laspy = pytest.importorskip("laspy")
-    from arcs.report.models import ply_to_las
+    from arcs.io.models import ply_to_las
 
     xyz, rem, cls = _cloud(2500, 3)
     write_ply(tmp_path / "m.ply", xyz, rem, cls)
@@ -113,7 +113,7 @@ def test_ply_to_las(tmp_path):
 
 def test_write_meshes(tmp_path):
     pytest.importorskip("open3d")
-    from arcs.report.models import write_meshes
+    from arcs.io.models import write_meshes
 
     # a 6 m x 4 m underside patch (a slab) and a structure with too few points
     g = np.stack(np.meshgrid(np.linspace(0, 6, 60), np.linspace(0, 4, 40)), -1).reshape(-1, 2)
@@ -130,3 +130,13 @@ def test_write_meshes(tmp_path):
     v = np.asarray(mesh.vertices)
     # the surface stays near the slab (Poisson may bulge a little at the edges)
     assert np.median(np.abs(v[:, 2] - 4.5)) < 0.2
+
+
+def test_old_import_path_is_the_same_writer():
+    """arcs.report.models re-exports the model files of arcs.io.models (the
+    pipeline writes model.ply without importing the report package)."""
+    import arcs.io.models as io_models
+    import arcs.report.models as report_models
+
+    for name in report_models.__all__:
+        assert getattr(report_models, name) is getattr(io_models, name)
