@@ -176,6 +176,16 @@ def compute_drive(scene: dict, world, t0: float, rng: np.random.Generator,
     px = ra[:, 0] + u * sn
     py = ra[:, 1] - u * cs
     pz = zc - cf * u
+    if world.rg.shape[0] > 3:
+        # crown / ruts: the height under the reference point, and the body
+        # follows the cross slope there (a rut or a crown under the track:
+        # the mean of the two wheel tracks' heights sets the roll)
+        half = 0.5 * float(v["track_m"])
+        ex = world.road_extra(s, u)
+        pz = pz + ex[:, 0]
+        el = world.road_extra(s, u - half)[:, 0]
+        er = world.road_extra(s, u + half)[:, 0]
+        cf = cf - (er - el) / (2 * half)
     yaw = th + np.arctan2(-du, 1.0 + u * kap)
     # local road gradient (plan): grade along T, -cf along the right normal
     gx = gr * cs - cf * sn
@@ -193,7 +203,12 @@ def compute_drive(scene: dict, world, t0: float, rng: np.random.Generator,
     sus = v["suspension"]
     ph = rng.uniform(0, 2 * np.pi, 3)
     speed_path = vs * np.hypot(1.0 + u * kap, du)
-    curv_path = np.gradient(yaw, s) if np.ptp(s) > 0 else np.zeros_like(s)
+    if np.all(np.diff(s) > 0) or np.ptp(s) == 0:
+        curv_path = np.gradient(yaw, s) if np.ptp(s) > 0 else np.zeros_like(s)
+    else:
+        # the vehicle stops: curvature from the rates where it moves
+        ds_dt = np.gradient(s, DT)
+        curv_path = np.where(ds_dt > 0.05, np.gradient(yaw, DT) / np.maximum(ds_dt, 0.05), 0.0)
     a_lat = speed_path ** 2 * curv_path
     # the body answers accelerations through the (damped) suspension: a
     # 0.1 s low-pass, which also keeps the road table's piecewise heading

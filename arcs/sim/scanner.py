@@ -11,8 +11,9 @@ beam footprint, of diameter ``a + b r`` (8 mm + 0.015 rad x range for the
 LMS111, arcs paper Eq. 1), straddles a depth edge whose range difference
 ``dD`` lies between 6 cm and 1.6 m, the return lies between the front and
 the background: ``r = r_f + w (r_b - r_f)`` with ``w`` the fraction of the
-footprint disc on the background, and its reflectivity is higher than both
-neighbours (``max(I_f, I_b) (1.3 + 0.4 sin(pi w))``).  The edge is located
+footprint disc on the background; its reflectivity rises smoothly from
+the front's at ``w = 0`` to the background's at ``w = 1``, above both in
+between (:func:`mixed_remission`).  The edge is located
 exactly by bisection of the scan angle between the two beams that hit
 different surfaces; ``r_f`` and ``r_b`` are the ranges of the two surfaces
 at the centroids of their parts of the footprint (a surface seen
@@ -128,11 +129,33 @@ def _disc_fraction(c):
 
 
 def _remission(spec, refl, cosi, r, rng, noise):
+    """(remission with noise, without it)."""
     f = np.where(r < 0.8, 1.0, np.clip(1.0 - 0.025 * (r - 0.8), 0.3, 1.0))
     val = spec.rssi_gain * refl * np.sqrt(np.clip(cosi, 0.02, 1.0)) * f
+    clean = val
     if noise:
         val = val + rng.normal(0.0, spec.rssi_sigma, val.shape)
-    return val
+    return val, clean
+
+
+# a mixed pixel's remission: the footprint's parts' (clean) remissions
+# blended by their shares, plus a rise that is zero at either end (a beam
+# wholly on one surface returns that surface's remission) and largest for
+# the beams with the largest range error, those half on each surface (Ye,
+# section II, Fig. 3b: "the reflectivity values are much larger than that
+# of the front and background objects"; "the reflectivity of a mixed pixel
+# is larger than that of a normal measurement"): the rise's peak is
+# MIX_REM_PEAK times the brighter surface's remission
+MIX_REM_PEAK = 0.7
+
+
+def mixed_remission(i_front, i_back, w):
+    """Remission of a mixed pixel with a share ``w`` of its footprint on the
+    background: ``i_front`` at w = 0 and ``i_back`` at w = 1, rising
+    smoothly in between (a sine bump of MIX_REM_PEAK x the brighter)."""
+    w = np.clip(w, 0.0, 1.0)
+    return (1.0 - w) * i_front + w * i_back \
+        + MIX_REM_PEAK * np.maximum(i_front, i_back) * np.sin(np.pi * w)
 
 
 def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, noise: bool,
@@ -157,8 +180,10 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
             else np.zeros(1)
         refl[is_slab] = mat[hit[is_slab]]
     rem = np.zeros((S, B))
+    rem_clean = np.zeros((S, B))
     hitany = hit != HIT_NONE
-    rem[hitany] = _remission(spec, refl[hitany], cosi[hitany], rng_[hitany], rng, noise)
+    rem[hitany], rem_clean[hitany] = _remission(spec, refl[hitany], cosi[hitany], rng_[hitany], rng,
+                                                noise)
     r_out = np.where(hitany, rng_, np.inf)
 
     # --- mixed pixels ----------------------------------------------------------
@@ -244,10 +269,17 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
                 _, first = np.unique((si * B + bj)[order], return_index=True)
                 sel = order[first]
                 si, bj, w, rf, rb, cbm, rmix, err = (x[sel] for x in (si, bj, w, rf, rb, cbm, rmix, err))
-                i_f = np.maximum(rem[si, cbm], rem[si, np.minimum(cbm + 1, B - 1)])
+                # the two surfaces' clean remissions: the beams on either
+                # side of the edge (front = the nearer); the beam keeps its
+                # own noise draw
+                i_lo = rem_clean[si, cbm]
+                i_hi = rem_clean[si, np.minimum(cbm + 1, B - 1)]
+                fh = front_hi[sel]
+                i_front = np.where(fh, i_hi, i_lo)
+                i_back = np.where(fh, i_lo, i_hi)
                 mixed_rows = np.column_stack([si, bj, err, rf, rb, w, r_out[si, bj]])
                 r_out[si, bj] = rmix
-                rem[si, bj] = i_f * (1.3 + 0.4 * np.sin(np.pi * w))
+                rem[si, bj] = mixed_remission(i_front, i_back, w) + (rem[si, bj] - rem_clean[si, bj])
                 mixed_mask[si, bj] = True
                 mixed_gross[si, bj] = np.abs(err) > MIX_SCANNED_K * spec.sigma
 
@@ -273,6 +305,8 @@ def simulate_chunk(world, drive, spec: ScannerSpec, t0_rel: np.ndarray, rng, *, 
             s_h, u_h = su[si, bj, 0], su[si, bj, 1]
             ra = road_at_many(world, s_h)
             clr = p[:, 2] - (ra[:, 3] - ra[:, 5] * u_h)
+            if world.rg.shape[0] > 3:
+                clr = clr - world.road_extra(s_h, u_h)[:, 0]
             lane = np.searchsorted(lane_bounds, u_h, side="right")
             lane = np.where(u_h == lane_bounds[-1], len(lane_bounds) - 1, lane)
             inl = (lane >= 1) & (lane <= len(lane_bounds) - 1)

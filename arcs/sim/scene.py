@@ -104,6 +104,9 @@ __all__ = ["load_scene", "parse_scene", "build_world", "Road", "MATERIALS", "DEF
 MATERIALS = {
     "asphalt": 0.11, "verge": 0.22, "concrete": 0.38, "tiles": 0.55, "steel": 0.30,
     "paint_new": 0.82, "paint_faded": 0.42, "wet": 0.75, "debris": 0.90, "retro": 1.0,
+    # grass is bright at the scanners' 905 nm (chlorophyll reflects in the
+    # near infrared): a verge brighter than the asphalt
+    "grass": 0.50,
 }
 
 SENSOR_MODELS = {
@@ -135,7 +138,9 @@ DEFAULTS = {
              "crossfall_pct": 2.0, "grade_pct": [[0.0, 0.0]], "radius_m": [[0.0, 0.0]],
              "edge_width_m": 0.15, "separator_width_m": 0.12, "separator_dash_m": [3.0, 9.0],
              "paint": "paint_new", "surface": "asphalt", "verge": "verge",
-             "line": [], "distractor": []},
+             "line": [], "distractor": [],
+             "crown_pct": 0.0, "crown_u_m": 0.0, "rut_depth_m": 0.0, "rut_width_m": 0.25,
+             "rut_offsets_m": None, "verge_slope_pct": [0.0, 0.0], "verge_from_m": [None, None]},
     "vehicle": {"duration_s": 10.0, "start_s_m": 0.0, "start_lane": 1, "speed_kmh": [[0.0, 60.0]],
                 "lane_change": [], "wheelbase_m": 3.0, "track_m": 1.6,
                 "suspension": {"pitch_deg": 0.12, "pitch_hz": 1.4, "roll_deg": 0.08,
@@ -205,16 +210,25 @@ STRUCT_DEFAULTS = {
     "barrier": {"underside_m": 4.45, "depth_m": 0.4, "beam_height_m": 0.5, "span_m": None,
                 "poles": None, "pole_size_m": [0.10, 0.10], "pole_length_m": 0.25,
                 "pole_spacing_m": 1.2, "columns": True, "material": "steel",
-                "pole_material": "paint_new"},
+                "pole_material": "paint_new", "skew_deg": 0.0},
     "overhead": {"underside_m": 5.6, "depth_m": 0.6, "beam_height_m": 1.0, "span_m": None,
-                 "signs": [], "columns": True, "material": "steel"},
+                 "signs": [], "columns": True, "material": "steel", "skew_deg": 0.0},
     "bridge": {"length_m": 14.0, "underside_m": 5.3, "slope_pct": 0.0, "span_m": None,
                "deck_thickness_m": 1.2, "beams": {"spacing_m": 3.0, "width_m": 0.5, "depth_m": 0.6,
                                                    "first_m": 1.0},
-               "piers": True, "material": "concrete"},
+               "piers": True, "material": "concrete", "skew_deg": 0.0, "cross_slope_pct": 0.0,
+               "edge_beams": {"width_m": 0.0, "depth_m": [0.0, 0.0]}, "pier_spacing_m": 0.0,
+               "pier_size_m": [0.8, 0.8]},
     "tunnel": {"length_m": 120.0, "profile": None, "sections": [], "bulges": [],
                "wall_gap_m": 1.2, "material": "concrete", "wall_material": "tiles"},
+    # beside the road, standing on the ground (never overhead): walls, guard
+    # rails (a rail on posts), kerbs and piers; u_m [from, to] across (from
+    # the left border), following the road's curve in pieces of segment_m
+    "roadside": {"type": "wall", "u_m": [-2.0, -1.8], "length_m": 50.0, "height_m": 1.0,
+                 "material": "concrete", "post_spacing_m": 2.0, "segment_m": 4.0},
 }
+# kinds that are structures of the survey (overhead parts; in the truth)
+SURVEY_KINDS = ("barrier", "overhead", "bridge", "tunnel")
 _COMMON = {"kind": "", "name": "", "s_m": 0.0, "posted_m": None}
 
 
@@ -240,6 +254,8 @@ def parse_scene(doc: dict, where: str = "scene") -> dict:
     r["grade_pct"] = _knots(f"{where}: road.grade_pct", r["grade_pct"])
     r["radius_m"] = _knots(f"{where}: road.radius_m", r["radius_m"])
     r["crossfall_pct"] = _knots(f"{where}: road.crossfall_pct", r["crossfall_pct"])
+    r["crown_pct"] = _knots(f"{where}: road.crown_pct", r["crown_pct"])
+    r["crown_u_m"] = _knots(f"{where}: road.crown_u_m", r["crown_u_m"])
     _num(f"{where}: road.length_m", r["length_m"], 10.0, 200000.0)
     for mat in (r["paint"], r["surface"], r["verge"]):
         if mat not in mats:
@@ -251,7 +267,7 @@ def parse_scene(doc: dict, where: str = "scene") -> dict:
         lines.append({"at": i, "present": True,
                       "width_m": r["edge_width_m"] if edge else r["separator_width_m"],
                       "dash_m": [] if edge else list(r["separator_dash_m"]), "phase_m": 0.0,
-                      "paint": r["paint"]})
+                      "paint": r["paint"], "gaps_m": []})
     for i, ln in enumerate(r["line"]):
         w = f"{where}: road.line[{i}]"
         at = ln.get("at")
@@ -312,6 +328,8 @@ def parse_scene(doc: dict, where: str = "scene") -> dict:
             raise _fail(w, f"kind must be one of {', '.join(STRUCT_DEFAULTS)}, found {kind!r}")
         m = _merge({**_COMMON, **STRUCT_DEFAULTS[kind]}, st, w)
         _num(w + ".s_m", m["s_m"], -50.0, r["length_m"])
+        if kind == "roadside" and m["type"] not in ("wall", "guardrail", "kerb", "pier"):
+            raise _fail(w, f"type must be wall, guardrail, kerb or pier, found {m['type']!r}")
         if m["name"] == "":
             m["name"] = f"{kind} {i + 1}"
         structs.append(m)
@@ -386,7 +404,33 @@ class Road:
                                                    cf[sel], np.cos(th[sel]), np.sin(th[sel])],
                                                   axis=1))
         self.grid = np.array([s_first, self.DS, float(n)])
+        if self.extended:
+            # crown / ruts / verges (arcs.sim.world module docstring)
+            crown = np.interp(self.s, *np.asarray(r["crown_pct"], float).T) * 0.01
+            crown_u = np.interp(self.s, *np.asarray(r["crown_u_m"], float).T)
+            self.data = np.ascontiguousarray(np.column_stack([self.data, crown, crown_u]))
+            ruts = self.rut_offsets() if r["rut_depth_m"] > 0 else []
+            vf = [(-r["shoulder_left_m"] - 0.5) if r["verge_from_m"][0] is None else r["verge_from_m"][0],
+                  (self.width + r["shoulder_right_m"] + 0.5) if r["verge_from_m"][1] is None
+                  else r["verge_from_m"][1]]
+            self.grid = np.array([s_first, self.DS, float(n), float(len(ruts)), r["rut_depth_m"],
+                                  r["rut_width_m"], vf[0], 0.01 * r["verge_slope_pct"][0], vf[1],
+                                  0.01 * r["verge_slope_pct"][1], *ruts])
         self._tree = cKDTree(self.data[:, :2])
+
+    @property
+    def extended(self) -> bool:
+        """A crown, ruts or rising verges: not a plane across (world kernels' extended road)."""
+        r = self.r
+        return bool(any(k[1] != 0 for k in r["crown_pct"]) or r["rut_depth_m"] > 0
+                    or any(v != 0 for v in r["verge_slope_pct"]))
+
+    def rut_offsets(self) -> list:
+        """Offsets of the wheel ruts: given, or both wheel paths of every lane."""
+        if self.r["rut_offsets_m"] is not None:
+            return [float(x) for x in self.r["rut_offsets_m"]]
+        c = self.line_u[:-1] + self.lanes / 2
+        return [float(x) for cc in c for x in (cc - 0.85, cc + 0.85)]
 
     def table(self):
         return self.grid, self.data
@@ -424,6 +468,9 @@ class Road:
                 dash, gap = ln["dash_m"]
                 on = np.mod(s - ln["phase_m"], dash + gap) < dash
                 frac = np.where(on, frac, 0.0)
+            for g0, g1 in ln.get("gaps_m") or ():
+                # paint worn away or never renewed there
+                frac = np.where((s >= g0) & (s <= g1), 0.0, frac)
             refl = refl + frac * (m[ln["paint"]] - refl)
         return refl
 
@@ -448,6 +495,22 @@ def _build_structure(j: int, m: dict, road: Road, where: str) -> Structure:
     kind = m["kind"]
     W = road.width
     span = m.get("span_m") or [-road.r["shoulder_left_m"] - 0.6, W + road.r["shoulder_right_m"] + 0.6]
+    skew = float(m.get("skew_deg", 0.0) or 0.0)
+    ext = None
+    cull = 0.0
+    if skew:
+        # a skewed frame (axis turned by skew from the road's tangent): on the
+        # road's line at offset u, local xi' lies at road s - s0 = (xi' + u
+        # sin) / cos and local u' = xi' tan + u / cos (straight road under it)
+        ps, pc, pt = math.sin(math.radians(skew)), math.cos(math.radians(skew)), \
+            math.tan(math.radians(skew))
+        L_ = m.get("length_m", m.get("depth_m", 1.0)) if kind == "bridge" else m["depth_m"]
+        band = [-road.r["shoulder_left_m"] - 0.5, W + road.r["shoulder_right_m"] + 0.5]
+        if not m.get("span_m"):
+            span = [span[0] / pc + min(0.0, L_ * pt), span[1] / pc + max(0.0, L_ * pt)]
+        along = [(x + u * ps) / pc for x in (0.0, L_) for u in band]
+        ext = (min(along), max(along))
+        cull = abs(span[1] - span[0]) * abs(ps) + 1.0
     slabs: list[Slab] = []
     if kind == "barrier":
         d, hb, us = m["depth_m"], m["beam_height_m"], m["underside_m"]
@@ -482,20 +545,43 @@ def _build_structure(j: int, m: dict, road: Road, where: str) -> Structure:
     elif kind == "bridge":
         L, us = m["length_m"], m["underside_m"]
         a_xi = m["slope_pct"] / 100.0
-        slabs.append(Slab(0.0, L, span[0], span[1], us, a_xi=a_xi, thickness=m["deck_thickness_m"],
-                          material=m["material"], part="deck"))
+        # a soffit sloping across: underside_m is its height over the left border
+        a_u = m["cross_slope_pct"] / 100.0
+        us0 = us + a_u * span[0] if a_u else us
+        slabs.append(Slab(0.0, L, span[0], span[1], us0, a_xi=a_xi, a_u=a_u,
+                          thickness=m["deck_thickness_m"], material=m["material"], part="deck"))
         b = m["beams"]
         if b and b.get("spacing_m", 0) > 0:
             x = b["first_m"]
             i = 0
             while x + b["width_m"] <= L - 0.2 + 1e-9:
                 slabs.append(Slab(x, x + b["width_m"], span[0], span[1],
-                                  us + a_xi * x - b["depth_m"], a_xi=a_xi, thickness=b["depth_m"],
-                                  material=m["material"], part=f"beam {i + 1}"))
+                                  us0 + a_xi * x - b["depth_m"], a_xi=a_xi, a_u=a_u,
+                                  thickness=b["depth_m"], material=m["material"],
+                                  part=f"beam {i + 1}"))
                 x += b["spacing_m"]
                 i += 1
+        eb = m["edge_beams"]
+        if eb and eb.get("width_m", 0) > 0:
+            # edge beams along the deck's two faces, hanging below the soffit
+            for i, (x0, dep) in enumerate(((0.0, eb["depth_m"][0]),
+                                           (L - eb["width_m"], eb["depth_m"][1]))):
+                if dep > 0:
+                    slabs.append(Slab(x0, x0 + eb["width_m"], span[0], span[1],
+                                      us0 + a_xi * x0 - dep, a_xi=a_xi, a_u=a_u, thickness=dep,
+                                      material=m["material"], part=f"edge beam {i + 1}"))
         if m["piers"]:
-            slabs += _columns(0.0, L, span, 0.8, us + m["deck_thickness_m"], m["material"])
+            top = us + m["deck_thickness_m"] + abs(a_u) * (span[1] - span[0])
+            if m["pier_spacing_m"] > 0:
+                # a long deck on piers: columns on both sides every pier_spacing_m
+                pw, pu = m["pier_size_m"]
+                x = 0.5 * (L % m["pier_spacing_m"])
+                while x + pw <= L + 1e-9:
+                    slabs += _columns(x, x + pw, span, pu, top, m["material"])
+                    x += m["pier_spacing_m"]
+            else:
+                slabs += _columns(0.0, L, span, 0.8, top if a_u else us + m["deck_thickness_m"],
+                                  m["material"])
         road_mode = False
     elif kind == "tunnel":
         L = m["length_m"]
@@ -535,12 +621,69 @@ def _build_structure(j: int, m: dict, road: Road, where: str) -> Structure:
     for sl in slabs:
         if sl.material not in road.materials:
             raise _fail(where, f"unknown material {sl.material!r}")
-    return Structure(j + 1, kind, m["name"], float(m["s_m"]), road_mode, slabs, m["posted_m"])
+    st = Structure(j + 1, kind, m["name"], float(m["s_m"]), road_mode, slabs, m["posted_m"],
+                   skew_deg=skew, cull_m=cull)
+    st.extent = ext
+    return st
+
+
+def _surface_rel(road: Road, s: float, u) -> np.ndarray:
+    """Road surface height at (s, u) above the reference line's elevation at s."""
+    from arcs.sim.world import _extra_many
+    u = np.atleast_1d(np.asarray(u, float))
+    cf = float(np.interp(s, road.s, road.data[:, 5]))
+    z = -cf * u
+    if road.extended:
+        z = z + _extra_many(np.full(u.size, float(s)), u, road.grid, road.data)[:, 0]
+    return z
+
+
+def _build_roadside(j0: int, m: dict, road: Road, where: str) -> list:
+    """A roadside object as road-following straight pieces of ``segment_m``
+    (walls, guard rails and kerbs follow the road's curve piece by piece)."""
+    ua, ub = sorted(float(x) for x in m["u_m"])
+    L = float(m["length_m"])
+    typ = m["type"]
+    seg = L if typ == "pier" else max(0.5, float(m["segment_m"]))
+    n = max(1, int(math.ceil(L / seg - 1e-9)))
+    out = []
+    for q in range(n):
+        s0 = float(m["s_m"]) + q * seg
+        ln = min(seg, float(m["s_m"]) + L - s0)
+        zs = _surface_rel(road, s0 + 0.5 * ln, [ua, ub])
+        lo, hi = float(zs.min()), float(zs.max())
+        h = float(m["height_m"])
+        mat = m["material"]
+        slabs = []
+        if typ in ("wall", "pier", "kerb"):
+            slabs.append(Slab(0.0, ln, ua, ub, lo - 0.5, thickness=hi - lo + 0.5 + h, overhead=False,
+                              material=mat, part=typ))
+        else:   # guard rail: a rail 0.45 .. 0.75 m up on posts
+            slabs.append(Slab(0.0, ln, ua, ub, lo + h - 0.3, thickness=0.3 + hi - lo, overhead=False,
+                              material=mat, part="rail"))
+            sp = float(m["post_spacing_m"])
+            x = (s0 - float(m["s_m"])) % sp
+            x = (sp - x) % sp
+            while x + 0.1 <= ln:
+                slabs.append(Slab(x, x + 0.1, ua, ub, lo - 0.5, thickness=hi - lo + h + 0.5,
+                                  overhead=False, material=mat, part="post"))
+                x += sp
+        for sl in slabs:
+            if sl.material not in road.materials:
+                raise _fail(where, f"unknown material {sl.material!r}")
+        out.append(Structure(j0 + q + 1, "roadside", m["name"], s0, True, slabs, None))
+    return out
 
 
 def build_world(scene: dict) -> World:
-    """The :class:`~arcs.sim.world.World` of a parsed scene (deterministic)."""
+    """The :class:`~arcs.sim.world.World` of a parsed scene (deterministic).
+
+    The survey's structures come first (ids 1.. in order of s), then the
+    roadside objects (walls, guard rails, kerbs, piers: nothing overhead)."""
     road = Road(scene["road"], scene["materials"])
+    survey = [m for m in scene["structure"] if m["kind"] in SURVEY_KINDS]
     structs = [_build_structure(j, m, road, f"structure[{j}] ({m['name']})")
-               for j, m in enumerate(scene["structure"])]
+               for j, m in enumerate(survey)]
+    for i, m in enumerate(m for m in scene["structure"] if m["kind"] == "roadside"):
+        structs += _build_roadside(len(structs), m, road, f"roadside[{i}] ({m['name']})")
     return World(road, structs)

@@ -271,8 +271,7 @@ def _dense_minima(world, j, lane_bounds, s_range=None):
     ov = [sl for sl in st.slabs if sl.overhead]
     if not ov:
         return []
-    xa = min(sl.xa for sl in ov)
-    xb = max(sl.xb for sl in ov)
+    xa, xb = st.along()
     if s_range is not None:
         xa = max(xa, s_range[0] - st.s0)
         xb = min(xb, s_range[1] - st.s0)
@@ -345,7 +344,7 @@ def simulate(scene_path, out, *, seed: int = 0, noise: bool = True, duration_s: 
         # replace what a session consists of, so no stale stream stays behind
         for f in out.iterdir():
             if f.is_file() and (f.suffix in (".rec", ".log", ".dbc")
-                                or f.name in ("session.toml", "truth.json", "truth.npz")):
+                                or f.name in ("session.toml", "truth.json", "truth.npz", HOLDOUT_NAME)):
                 f.unlink()
     out.mkdir(parents=True, exist_ok=True)
     world = build_world(sc)
@@ -517,7 +516,105 @@ def simulate(scene_path, out, *, seed: int = 0, noise: bool = True, duration_s: 
     meta["generation_s"] = time.perf_counter() - t_start
     np.savez_compressed(out / "truth.npz", **arrays)
     (out / "truth.json").write_text(json.dumps(_jsonable(meta), indent=1, allow_nan=False))
+    hold = _holdout_truth(meta, sick, sick_ids, sc["faults"], seed)
+    (out / HOLDOUT_NAME).write_text(json.dumps(_jsonable(hold), indent=1, allow_nan=False))
     return out
+
+
+# the same truth in the independent validation sessions' format
+# (/work/shared/validation: score.py TRUTH RESULTS reads it)
+HOLDOUT_NAME = "truth_holdout.json"
+
+
+def _holdout_truth(meta: dict, sick: dict, sick_ids: list, faults: dict, seed: int) -> dict:
+    """``truth_holdout.json``: format ``arcs-holdout-truth/1`` (the fields the
+    validation scorer reads), from this simulator's truth."""
+    structs = []
+    for st in meta["structures"]:
+        j = st["id"] - 1
+        lanes = []
+        for ln in st["lanes"]:
+            d = ln["dense"]
+            row = {"lane": ln["lane"], "lane_left_offset_m": ln["lane_from_m"],
+                   "lane_right_offset_m": ln["lane_to_m"],
+                   "clearance_m": d["clearance_m"] if d else None,
+                   "chainage_m": d["chainage_m"] if d else None,
+                   "offset_from_left_border_m": d["offset_m"] if d else None,
+                   "near_min": ([{"chainage_m": d.get("near_min_chainage_m",
+                                                      [d["chainage_m"], d["chainage_m"]]),
+                                  "offset_m": [d["offset_m"], d["offset_m"]]}] if d else []),
+                   "sampled_clearance_m": None, "sampled_sensor": None, "sampled_chainage_m": None,
+                   "sampled_offset_m": None, "sampled_near_min": [], "sampled_by_sensor": {}}
+            for sid in sick_ids:
+                pl = ln["scanned"].get(sid)
+                if not pl:
+                    continue
+                m = sick[sid]["minima"]
+                gi = m[:, 0].astype(np.int64)
+                sel = (m[:, 1] == j) & (m[:, 2] == ln["lane"]) & (sick[sid]["dec"][gi] >= 0)
+                mm = m[sel]
+                near = mm[mm[:, 3] <= mm[:, 3].min() + NEAR_MIN_M]
+                cl = {"chainage_m": pl.get("near_min_chainage_m", [pl["chainage_m"]] * 2),
+                      "offset_m": [float(near[:, 7].min()), float(near[:, 7].max())]}
+                row["sampled_by_sensor"][sid] = {
+                    "clearance_m": pl["clearance_m"], "chainage_m": pl["chainage_m"],
+                    "offset_from_left_border_m": pl["offset_m"], "scan": pl["scan"],
+                    "beam": pl["beam"], "n_points": pl["n_points"], "near_min": [cl]}
+                if row["sampled_clearance_m"] is None or pl["clearance_m"] < row["sampled_clearance_m"]:
+                    row.update(sampled_clearance_m=pl["clearance_m"], sampled_sensor=sid,
+                               sampled_chainage_m=pl["chainage_m"], sampled_offset_m=pl["offset_m"],
+                               sampled_near_min=[cl])
+            lanes.append(row)
+        structs.append({"id": st["id"], "kind": st["kind"], "name": st["name"],
+                        "start_chainage_m": st["start_chainage_m"],
+                        "end_chainage_m": st["end_chainage_m"], "posted_m": st["posted_m"],
+                        "lanes": lanes})
+    mixed = {}
+    for sid in sick_ids:
+        r = sick[sid]
+        m = r["mixed"]
+        gen = m[:, 0].astype(np.int64) if m.size else np.zeros(0, np.int64)
+        keep = r["dec"][gen] >= 0 if m.size else np.zeros(0, bool)
+        m, gen = m[keep], gen[keep]
+        # scan_alt: telegrams lost only to a bad XOR checksum (the injected
+        # corruptions) counted too
+        bad = np.zeros(r["lost"].size, bool)
+        bad[[f["scan"] for f in faults["corrupt"] if f.get("sensor") == sid
+             and 0 <= f["scan"] < bad.size]] = True
+        alt = np.cumsum(~r["lost"] | bad) - 1
+        rmix = m[:, 6] + m[:, 2] if m.size else np.zeros(0)
+        mixed[sid] = {"scan": r["dec"][gen].tolist(), "scan_alt": alt[gen].tolist(),
+                      "beam": m[:, 1].astype(np.int64).tolist() if m.size else [],
+                      "range_step_m": np.abs(m[:, 4] - m[:, 3]).tolist() if m.size else [],
+                      "deviation_m": (np.minimum(np.abs(rmix - m[:, 3]), np.abs(rmix - m[:, 4])).tolist()
+                                      if m.size else []),
+                      "front_fraction": (1.0 - m[:, 5]).tolist() if m.size else [],
+                      "range_error_m": np.abs(rmix - m[:, 3]).tolist() if m.size else []}
+    return {
+        "format": "arcs-holdout-truth/1", "scenario": meta["scene"].get("name") or "sim",
+        "seed": int(seed), "noise": meta["noise"], "session_id": meta["scene"]["session"]["id"],
+        "t0_host_s": meta["t0_host_s"], "distance_m": meta["distance_m"],
+        "chainage_origin": "true time of beam 0 of the first decoded profile scanner telegram",
+        "structures": structs,
+        "lane_lines": [{"name": f"line {ln['at']}", "offset_from_left_border_m": ln["offset_m"],
+                        "width_m": ln["width_m"], "dashed": bool(ln["dash_m"]),
+                        "dash_paint_gap_m": ln["dash_m"] or None,
+                        "faded": ln["paint"] == "paint_faded"} for ln in meta["lanes"]["lines"]],
+        "lanes": [{"lane": i + 1, "left_offset_m": a, "right_offset_m": b} for i, (a, b)
+                  in enumerate(zip(meta["lanes"]["bounds_m"][:-1], meta["lanes"]["bounds_m"][1:],
+                                   strict=True))],
+        "mixed_pixels": mixed,
+        "definitions": {
+            "source": "written by arcs simulate from truth.json (arcs.sim.truth documents every field)",
+            "clearance_m": "continuous minimum of the geometry over the lane and the structure (truth.json dense)",
+            "sampled_clearance_m": "minimum over noise-free hit points of valid, decoded beams on overhead "
+                                   "surfaces inside the lane that no mixing moved by more than 2 sigma of the "
+                                   "scanner's range noise (truth.json scanned.overall)",
+            "range_error_m": "mixed pixel: |recorded range before noise - the front part's range|",
+            "scan_index": "scan: index among decoded telegrams; scan_alt also counts the telegrams lost "
+                          "only to an injected checksum corruption",
+        },
+    }
 
 
 def _previous_simulation(folder: Path) -> bool:
@@ -574,8 +671,9 @@ def _structures(truth, world, sick, sick_ids, lane_bounds, origin, s_range):
     """Per structure: chainage extent, dense and scanned minima per lane."""
     for j, st in enumerate(world.structures):
         ov = [sl for sl in st.slabs if sl.overhead]
-        xa = min(sl.xa for sl in ov)
-        xb = max(sl.xb for sl in ov)
+        if not ov:          # roadside objects: nothing overhead, not a structure of the survey
+            continue
+        xa, xb = st.along()
         if st.s0 + xb < s_range[0] or st.s0 + xa > s_range[1]:
             # not passed by this drive (e.g. a shortened --duration)
             truth.meta.setdefault("structures_not_driven", []).append(st.name)

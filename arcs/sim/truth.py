@@ -323,7 +323,7 @@ class Truth:
         ov = [sl for sl in st.slabs if sl.overhead]
         if not ov:
             return None
-        return j, st, ov, min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+        return (j, st, ov) + tuple(st.along())
 
     def lane_profile(self, sid: int, lane: int, ds: float = 0.05,
                      du: float = 0.01) -> tuple[np.ndarray, np.ndarray]:

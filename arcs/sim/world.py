@@ -16,6 +16,15 @@ Road
     positive when the road falls to the right).  It extends without end
     across; beyond the shoulders it is verge.
 
+    Scenes may add to that plane (the *extended* road, flagged by a road
+    grid ``rg`` longer than 3): a crown ``k(s) (uc(s) - |u - uc(s)|)``
+    (``k`` the crown's crossfall on both sides, ``uc`` its offset; 0 at
+    the left border, so ``zc`` stays the border's elevation), wheel ruts
+    ``-depth exp(-(u - c)^2 / 2 w^2)`` at fixed offsets ``c``, and verges
+    rising beyond ``u_l`` (left) and ``u_r`` (right) by a slope.  ``rg`` =
+    (s_first, ds, n, n_ruts, depth, w, u_l, slope_l, u_r, slope_r, c...);
+    ``rd`` gains columns 8, 9: k and uc.
+
     The line is tabulated every ``ds`` metres (position, heading, elevation,
     grade, crossfall) and interpolated: cubic Hermite for position (with
     the heading as tangent) and elevation (with the grade as derivative),
@@ -98,6 +107,48 @@ def _road_at(s, rg, rd):
     return x, y, th, z, g, c, kap
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _extra_at(s, u, rg, rd):
+    """Crown, ruts and verges of an extended road at (s, u): the height
+    added to ``zc - cf u`` and its derivative across (0, 0 for a plane)."""
+    if rg.shape[0] <= 3:
+        return 0.0, 0.0
+    s_first, ds, n = rg[0], rg[1], int(rg[2])
+    f = (s - s_first) / ds
+    i = int(math.floor(f))
+    if i < 0:
+        i = 0
+    elif i > n - 2:
+        i = n - 2
+    t = f - i
+    k = rd[i, 8] + t * (rd[i + 1, 8] - rd[i, 8])
+    uc = rd[i, 9] + t * (rd[i + 1, 9] - rd[i, 9])
+    dz = 0.0
+    dd = 0.0
+    if k != 0.0:
+        if u < uc:
+            dz += k * u
+            dd += k
+        else:
+            dz += k * (2.0 * uc - u)
+            dd -= k
+    nr = int(rg[3])
+    if nr > 0 and rg[4] != 0.0:
+        w = rg[5]
+        for q in range(nr):
+            x = (u - rg[10 + q]) / w
+            e = rg[4] * math.exp(-0.5 * x * x)
+            dz -= e
+            dd += e * x / w
+    if u < rg[6]:
+        dz += rg[7] * (rg[6] - u)
+        dd -= rg[7]
+    elif u > rg[8]:
+        dz += rg[9] * (u - rg[8])
+        dd += rg[9]
+    return dz, dd
+
+
 @numba.njit(cache=True, nogil=True)
 def _to_road(px, py, s_guess, rg, rd):
     """Plan point -> road (s, u): Newton on (p - C(s)) . T(s) = 0."""
@@ -123,7 +174,10 @@ def _road_z_plan(px, py, s_guess, rg, rd):
     """Road surface elevation under a plan point; returns (z, s, u)."""
     s, u = _to_road(px, py, s_guess, rg, rd)
     x, y, th, zc, g, c, kap = _road_at(s, rg, rd)
-    return zc - c * u, s, u
+    z = zc - c * u
+    if rg.shape[0] > 3:
+        z += _extra_at(s, u, rg, rd)[0]
+    return z, s, u
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -152,7 +206,7 @@ def _zref(j, xi, st_f, rg, rd):
     return st_f[j, 6], 0.0
 
 
-# structure table st_f (J, 9): s0, ox, oy, tx, ty, road_mode, z_level, reach, spare
+# structure table st_f (J, 9): s0, ox, oy, tx, ty, road_mode, z_level, reach, cull margin (skew)
 # slab table sl_f (K, 10): xa, xb, ua, ub, h0, a_xi, a_u, thickness, overhead, struct
 
 @numba.njit(cache=True, nogil=True)
@@ -212,6 +266,18 @@ def _road_xy_many(s, u, rg, rd):
         out[i, 0] = x + u[i] * math.sin(th)
         out[i, 1] = y - u[i] * math.cos(th)
         out[i, 2] = zc - c * u[i]
+        if rg.shape[0] > 3:
+            out[i, 2] += _extra_at(s[i], u[i], rg, rd)[0]
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _extra_many(s, u, rg, rd):
+    """Crown/rut/verge height and its derivative across at road (s, u)."""
+    n = s.shape[0]
+    out = np.zeros((n, 2))
+    for i in numba.prange(n):
+        out[i, 0], out[i, 1] = _extra_at(s[i], u[i], rg, rd)
     return out
 
 
@@ -239,10 +305,20 @@ def _cast_road(ox, oy, oz, dx, dy, dz, s_o, lmax, rg, rd):
     lam = -g0 / slope
     if lam > 1.2 * lmax + 1.0:
         return np.inf, s, u
-    for _ in range(_NEWTON + 2):
+    ext = rg.shape[0] > 3
+    for _ in range(_NEWTON + 2 + (6 if ext else 0)):
         px, py, pz = ox + lam * dx, oy + lam * dy, oz + lam * dz
         zr, s, u = _road_z_plan(px, py, s, rg, rd)
         g = pz - zr
+        if ext:
+            # the slope of the road under the ray where it is now (a crown
+            # or a rut changes it across the road)
+            x, y, th, zc, gr, c, kap = _road_at(s, rg, rd)
+            ct, st = math.cos(th), math.sin(th)
+            dd = _extra_at(s, u, rg, rd)[1]
+            sl = dz - (gr * (dx * ct + dy * st) + (dd - c) * (dx * st - dy * ct))
+            if sl < -1e-3:
+                slope = sl
         lam -= g / slope
         if abs(g) < 1e-10:
             break
@@ -262,7 +338,8 @@ def _cast_slabs(ox, oy, oz, dx, dy, dz, s_o, lbest, st_f, sl_f, rg, rd):
         j = int(sl_f[k, 9])
         # cull by road s: the structure frame spans s0 + [xa, xb]
         s0 = st_f[j, 0]
-        if s_o < s0 + sl_f[k, 0] - reach or s_o > s0 + sl_f[k, 1] + reach:
+        # st_f[j, 8]: how far a skewed frame's rectangles reach along the road beyond xa, xb
+        if s_o < s0 + sl_f[k, 0] - reach - st_f[j, 8] or s_o > s0 + sl_f[k, 1] + reach + st_f[j, 8]:
             continue
         tx, ty = st_f[j, 3], st_f[j, 4]
         rx, ry = ox - st_f[j, 1], oy - st_f[j, 2]
@@ -471,6 +548,8 @@ def _cast_scans(t0, dt_beam, phi, lever, rvs, tr_g, tr_d, lmax, st_f, sl_f, rg, 
             su[i, b, 1] = ur
             x, y, th, zc, g, c, kap = _road_at(sr, rg, rd)
             # road normal ~ (-grad z, 1) normalised
+            if rg.shape[0] > 3:
+                c = c - _extra_at(sr, ur, rg, rd)[1]
             gx = g * math.cos(th) - c * math.sin(th)
             gy = g * math.sin(th) + c * math.cos(th)
             nn = math.sqrt(gx * gx + gy * gy + 1.0)
@@ -540,6 +619,21 @@ class Structure:
     slabs: list
     posted_m: float | None = None
     z_level: float = 0.0
+    skew_deg: float = 0.0           # the frame's axis turned from the road's tangent (left positive)
+    cull_m: float = 0.0             # how far its rectangles reach along the road beyond xa, xb
+    extent: tuple | None = None     # skewed: road s - s0 of its overhead part over the road
+
+    def along(self) -> tuple[float, float] | None:
+        """Road s - s0 from, to of the overhead part (None: nothing overhead).
+        A skewed structure's rectangles cross the road obliquely: their
+        extent over the road is wider than xa, xb."""
+        ov = [sl for sl in self.slabs if sl.overhead]
+        if not ov:
+            return None
+        xa, xb = min(sl.xa for sl in ov), max(sl.xb for sl in ov)
+        if self.skew_deg and self.extent is not None:
+            return min(xa, self.extent[0]), max(xb, self.extent[1])
+        return xa, xb
 
 
 class World:
@@ -566,8 +660,9 @@ class World:
                 xs = [sl.xa for sl in s.slabs] + [sl.xb for sl in s.slabs]
                 xm = 0.5 * (min(xs) + max(xs))
                 s.z_level = float(_road_at(s.s0 + xm, self.rg, self.rd)[3])
+            th = th + math.radians(s.skew_deg)
             st[j] = (s.s0, x, y, math.cos(th), math.sin(th), 1.0 if s.road_mode else 0.0,
-                     s.z_level, reach_m, 0.0)
+                     s.z_level, reach_m, s.cull_m)
             for sl in s.slabs:
                 slabs.append((sl.xa, sl.xb, sl.ua, sl.ub, sl.h0, sl.a_xi, sl.a_u,
                               sl.thickness if math.isfinite(sl.thickness) else 1e300,
@@ -591,6 +686,15 @@ class World:
         s_guess = np.ascontiguousarray(np.broadcast_to(s_guess, x.shape), np.float64)
         z, s, u = _road_many(x, y, s_guess, self.rg, self.rd)
         return s, u, z
+
+    def road_extra(self, s, u):
+        """(n, 2): crown/rut/verge height added to the road plane at road
+        (s, u), and its derivative across (zeros for a plane road)."""
+        s = np.ascontiguousarray(s, np.float64).ravel()
+        u = np.ascontiguousarray(np.broadcast_to(u, s.shape), np.float64).ravel()
+        if self.rg.shape[0] <= 3:
+            return np.zeros((s.size, 2))
+        return _extra_many(s, u, self.rg, self.rd)
 
     def road_point(self, s, u):
         """Road (s, u) -> world (n, 3) on the road surface."""
