@@ -130,7 +130,8 @@ def random_scene_doc(seed: int) -> dict:
         knots += [[_r(t, 1), knots[-1][1]], [_r(t + dur, 1), v]]
         t += dur + u(2.0, 6.0, 1)
     for k in knots:
-        drawn["speed_kmh"].add(k[1])
+        if k[1] > 0:            # (a stop is a drive event)
+            drawn["speed_kmh"].add(k[1])
     dist = _speed_distance(knots, D)
     start_s = 30.0
     s_end = start_s + dist

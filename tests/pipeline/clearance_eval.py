@@ -541,15 +541,294 @@ def evaluate_sessions(paths, summary=False, out=None):  # pragma: no cover - nee
     return evals
 
 
+# ---------------------------------------------------------------------------
+# Random scenes (arcs.sim.generate): the evaluation over roads the pipeline
+# was not written against, with every failure sorted into a class
+# ---------------------------------------------------------------------------
+
+# a lane passes as the validation scorer passes it: within 15 mm of the
+# scanned truth (or within 2 sigma, sigma itself at most 15 mm), not above
+# it by more than 3 sigma + 1 mm, its minimum within 1 m along and 0.3 m
+# across of a place tied with the true one
+TOL_M = 0.015
+CH_TOL_M = 1.0
+OFF_TOL_M = 0.3
+
+FAILURE_CLASSES = {
+    "crash": "the pipeline raised (no results)",
+    "sim error": "the simulator raised (a generator defect, not the pipeline's)",
+    "structure missed": "a true structure overlaps no reported one",
+    "invented structure": "a reported structure overlaps no true one",
+    "wrong kind": "found with another kind",
+    "wrong lane count": "the structure's lanes reported differ in number from the painted lanes",
+    "lane missing": "a lane the scanners saw has no clearance",
+    "invented lane": "a lane reported that the truth does not have",
+    "thin part": "reads > 50 mm above the real minimum over the lane (a part between scans)",
+    "lane over a wall": "the lane's minimum lies outside the true lane (by > 0.3 m)",
+    "wrong place": "minimum more than 1 m along or 0.3 m across from any place tied with the true one",
+    "unseen road": "the error sits on a lane whose road the pipeline says it did not see",
+    "error": "outside 15 mm (and outside 2 sigma) with none of the above",
+    "sigma": "reads more than 3 sigma + 1 mm above the scanned truth",
+}
+
+
+def _match(found, ts):
+    best = None
+    for fs in found:
+        ov = min(fs["end_chainage_m"], ts["end_chainage_m"]) - max(fs["start_chainage_m"],
+                                                                     ts["start_chainage_m"])
+        if ov > -1.0 and (best is None or ov > best[0]):
+            best = (ov, fs)
+    return best[1] if best else None
+
+
+def classify(truth_meta, results, rows, lane_err):
+    """Failures of one session: [{structure, kind, lane, cls, classes, said, err_mm, ...}].
+
+    ``cls`` the first class that applies (order of :data:`FAILURE_CLASSES`),
+    ``classes`` all that apply; ``said`` what the lane itself reported that
+    tells of the trouble (may_be_lower, thin_minimum, road not seen,
+    boundary inferred): a failure the pipeline reported honestly."""
+    out = []
+    found = results.get("structures", [])
+    tstr = {s["id"]: s for s in truth_meta["structures"]}
+    if lane_err.get("structures_invented"):
+        out.append(dict(structure=None, kind=None, lane=None, cls="invented structure",
+                        classes=["invented structure"], said=[],
+                        detail=f"{lane_err['structures_invented']} reported structure(s) overlap no true one"))
+    by_struct = {}
+    for r in rows:
+        by_struct.setdefault(r["structure"], []).append(r)
+    for sid, srows in by_struct.items():
+        ts = tstr[sid]
+        fs = _match(found, ts)
+        base = dict(structure=sid, kind=ts["kind"], name=ts["name"])
+        if fs is None:
+            out.append(dict(base, lane=None, cls="structure missed", classes=["structure missed"], said=[],
+                            detail=f"true {ts['start_chainage_m']:.1f}..{ts['end_chainage_m']:.1f} m"))
+            continue
+        s_classes = []
+        if fs["kind"] != ts["kind"]:
+            s_classes.append("wrong kind")
+        n_true = len(ts["lanes"])
+        n_found = len(fs["lanes"])
+        if n_true != n_found:
+            s_classes.append("wrong lane count")
+        extra = srows[0].get("extra_lanes") or []
+        if extra:
+            s_classes.append("invented lane")
+        if s_classes:
+            out.append(dict(base, lane=None, cls=s_classes[0], classes=s_classes, said=[],
+                            detail=f"found {fs['kind']} with {n_found} lane(s); true {n_true}"))
+        for r in srows:
+            tl = next(x for x in ts["lanes"] if x["lane"] == r["lane"])
+            if r.get("true_scanned") is None:
+                continue            # nothing of it scanned: unobservable
+            fl = next((x for x in fs["lanes"] if x["lane"] == r["lane"]), None)
+            said = []
+            if fl is not None:
+                if fl.get("may_be_lower"):
+                    said.append("may_be_lower")
+                if fl.get("thin_minimum"):
+                    said.append("thin_minimum")
+                if fl.get("road_seen") is not None and fl["road_seen"] < 0.5:
+                    said.append(f"road_seen={fl['road_seen']:.2f}")
+                if fl.get("boundary_inferred"):
+                    said.append("boundary_inferred")
+            lb = dict(base, lane=r["lane"], said=said)
+            if r.get("err") is None:
+                out.append(dict(lb, cls="lane missing", classes=["lane missing"], detail="no clearance"))
+                continue
+            e, unc = r["err"], r["unc"]
+            within = abs(e) <= TOL_M or (unc <= TOL_M and abs(e) <= 2 * unc)
+            high = e > 0.001 and e > 3 * unc + 0.001
+            place = r["ch_tied_err"] <= CH_TOL_M and r.get("off_tied_err", np.inf) <= OFF_TOL_M
+            if within and not high and place:
+                continue
+            cl = []
+            if r.get("dense_err", 0.0) > 0.05 and e > TOL_M:
+                cl.append("thin part")
+            off = fl["offset_from_left_border_m"]
+            if off < tl["lane_from_m"] - OFF_TOL_M or off > tl["lane_to_m"] + OFF_TOL_M:
+                cl.append("lane over a wall")
+            if not place:
+                cl.append("wrong place")
+            if not within:
+                if any(s.startswith("road_seen") for s in said):
+                    cl.append("unseen road")
+                if not cl:
+                    cl.append("error")
+            if high:
+                cl.append("sigma")
+            order = list(FAILURE_CLASSES)
+            cl = sorted(set(cl), key=order.index)
+            out.append(dict(lb, cls=cl[0], classes=cl, err_mm=1000 * e, unc_mm=1000 * unc,
+                            dense_err_mm=1000 * r.get("dense_err", np.nan),
+                            real_err_mm=1000 * r.get("real_err", np.nan),
+                            detail=f"err {1000 * e:+.1f} mm, sigma {1000 * unc:.1f} mm, "
+                                   f"real {1000 * r.get('real_err', np.nan):+.1f} mm, "
+                                   f"dense {1000 * r.get('dense_err', np.nan):+.1f} mm, "
+                                   f"ch {r['ch_tied_err']:.2f} m, off {r.get('off_tied_err', np.inf):.2f} m"))
+    return out
+
+
+def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
+    """Simulate, process and score one random seed (a worker)."""
+    import json as _json
+    import shutil
+    import tempfile
+    import time
+    import traceback
+
+    seed, keep = args
+    t0 = time.perf_counter()
+    tmp = Path(tempfile.mkdtemp(prefix=f"arcs-rnd{seed}-"))
+    sess = (Path(keep) / f"random-{seed}") if keep else tmp / "session"
+    rec = dict(seed=seed, rows=[], lane_err={}, failures=[], t_sim=None, t_proc=None)
+    try:
+        from arcs.sim.generate import random_scene
+        from arcs.sim.simulate import simulate
+
+        simulate(None, sess, seed=seed, scene=random_scene(seed), overwrite=True)
+    except Exception as err:  # noqa: BLE001 - reported as a class
+        rec["failures"] = [dict(structure=None, kind=None, lane=None, cls="sim error", classes=["sim error"],
+                                said=[], detail=f"{type(err).__name__}: {err}"[:300])]
+        rec["trace"] = traceback.format_exc()
+        shutil.rmtree(tmp, ignore_errors=True)
+        return rec
+    rec["t_sim"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    try:
+        res, _an, analysis = run_session(sess, tmp / "out")
+    except Exception as err:  # noqa: BLE001 - reported as a class
+        rec["failures"] = [dict(structure=None, kind=None, lane=None, cls="crash", classes=["crash"],
+                                said=[], detail=f"{type(err).__name__}: {err}"[:300])]
+        rec["trace"] = traceback.format_exc()
+        shutil.rmtree(tmp, ignore_errors=True)
+        return rec
+    rec["t_proc"] = time.perf_counter() - t1
+    try:
+        rows, lane_err = compare(sess, res, analysis)
+        meta = _json.loads((sess / "truth.json").read_text())
+        rec["failures"] = classify(meta, res, rows, lane_err)
+        for r in rows:
+            r["_sess"] = f"random-{seed}"
+        rec["rows"], rec["lane_err"] = rows, lane_err
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rec
+
+
+def class_table(recs) -> str:
+    """Failures by class: lanes (or structures) failing, how many of them the
+    pipeline reported honestly, and the seeds."""
+    cnt = {}
+    for rec in recs:
+        for f in rec["failures"]:
+            for c in f["classes"]:
+                d = cnt.setdefault(c, dict(n=0, said=0, seeds=[]))
+                d["n"] += 1
+                d["said"] += bool(f.get("said"))
+                if rec["seed"] not in d["seeds"]:
+                    d["seeds"].append(rec["seed"])
+    lines = [f"{'class':20s} {'n':>5s} {'said':>5s} {'sessions':>8s}  seeds"]
+    for c in FAILURE_CLASSES:
+        if c in cnt:
+            d = cnt[c]
+            sd = " ".join(str(s) for s in d["seeds"][:25]) + (" ..." if len(d["seeds"]) > 25 else "")
+            lines.append(f"{c:20s} {d['n']:5d} {d['said']:5d} {len(d['seeds']):8d}  {sd}")
+    n_ok = sum(1 for r in recs if not r["failures"])
+    lines.append(f"sessions without a failure: {n_ok}/{len(recs)}")
+    lines.append("n: failures of the class (a lane, or a structure for kind/lane count/missed); "
+                 "said: of them, lanes that reported may_be_lower, thin_minimum, road_seen < 0.5 or "
+                 "boundary_inferred; a failure has every class that applies")
+    return "\n".join(lines) + "\n"
+
+
+def read_seeds(path) -> list[int]:
+    """Seeds of a list file: one integer a line, # comments."""
+    out = []
+    for ln in Path(path).read_text().splitlines():
+        ln = ln.split("#", 1)[0].strip()
+        if ln:
+            out.append(int(ln))
+    return out
+
+
+def evaluate_random(seeds, workers=1, keep=None, out=None, log=sys.stdout):  # pragma: no cover
+    """Simulate, process and score random seeds; prints each failure with its
+    seed as it comes, then the summary table and the failure classes."""
+    import time
+
+    t0 = time.perf_counter()
+    jobs = [(int(s), keep) for s in seeds]
+    recs = []
+    if workers > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, maxtasksperchild=20) as pool:
+            it = pool.imap_unordered(_eval_seed, jobs)
+            for rec in it:
+                recs.append(rec)
+                _print_rec(rec, log)
+    else:
+        for j in jobs:
+            rec = _eval_seed(j)
+            recs.append(rec)
+            _print_rec(rec, log)
+    recs.sort(key=lambda r: r["seed"])
+    wall = time.perf_counter() - t0
+    evals = [("random", r["rows"], r["lane_err"]) for r in recs if r["rows"]]
+    text = summarize(evals) if evals else "no session processed\n"
+    text += "\n" + class_table(recs)
+    ts = [r["t_sim"] for r in recs if r["t_sim"]]
+    tp = [r["t_proc"] for r in recs if r["t_proc"]]
+    text += (f"\n{len(recs)} random sessions in {wall:.0f} s wall with {workers} worker(s)"
+             f" (per session: simulate {np.mean(ts) if ts else float('nan'):.1f} s, process "
+             f"{np.mean(tp) if tp else float('nan'):.1f} s)\n")
+    print(text, file=log, flush=True)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text)
+    return recs
+
+
+def _print_rec(rec, log):  # pragma: no cover
+    if not rec["failures"]:
+        print(f"seed {rec['seed']}: ok ({len(rec['rows'])} lanes)", file=log, flush=True)
+    for f in rec["failures"]:
+        where = f"structure {f['structure']} {f.get('kind') or ''}".strip() if f["structure"] else "session"
+        lane = f" lane {f['lane']}" if f.get("lane") else ""
+        said = f" [said: {', '.join(f['said'])}]" if f.get("said") else ""
+        print(f"FAIL seed {rec['seed']} {where}{lane}: {'/'.join(f['classes'])}: {f['detail']}{said}"
+              f"  (replay: arcs simulate --random {rec['seed']} --out DIR)", file=log, flush=True)
+
+
 def main(argv=None):  # pragma: no cover
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m tests.pipeline.clearance_eval",
                                  description="error table of arcs process against the simulator's truth")
-    ap.add_argument("sessions", nargs="+", help="simulated session folders (arcs simulate)")
+    ap.add_argument("sessions", nargs="*", help="simulated session folders (arcs simulate)")
     ap.add_argument("--summary", action="store_true", help="also the table per scene")
     ap.add_argument("--out", help="write the summary table to this file")
+    ap.add_argument("--random", type=int, default=None, metavar="N",
+                    help="evaluate N random scenes (arcs simulate --random SEED), seeds --first.. or --seeds")
+    ap.add_argument("--seeds", default=None, help="file of seeds (one a line), e.g. "
+                                                  "tests/pipeline/random_seeds.txt; with --random N: its first N")
+    ap.add_argument("--first", type=int, default=1, help="first seed of --random N without --seeds")
+    ap.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    ap.add_argument("--keep", default=None, help="keep the simulated sessions in this folder")
     a = ap.parse_args(argv)
+    if a.random is not None or a.seeds:
+        seeds = read_seeds(a.seeds) if a.seeds else list(range(a.first, a.first + (a.random or 0)))
+        if a.random is not None:
+            seeds = seeds[:a.random]
+        evaluate_random(seeds, workers=a.workers, keep=a.keep, out=a.out)
+        return
+    if not a.sessions:
+        ap.error("give session folders, or --random N / --seeds FILE")
     evaluate_sessions(a.sessions, summary=a.summary or bool(a.out), out=a.out)
 
 
