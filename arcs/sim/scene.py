@@ -675,11 +675,30 @@ def _build_roadside(j0: int, m: dict, road: Road, where: str) -> list:
     return out
 
 
+def _upgrade(scene: dict) -> dict:
+    """A parsed scene stored by an older simulator (truth.json) with the keys
+    added since at their defaults (which build the same world as then)."""
+    r = scene["road"]
+    new = [k for k in DEFAULTS["road"] if k not in r]
+    miss_st = any(k not in m for m in scene["structure"] for k in STRUCT_DEFAULTS[m["kind"]])
+    if not new and not miss_st:
+        return scene
+    sc = dict(scene)
+    r = dict(r)
+    for k in new:
+        v = copy.deepcopy(DEFAULTS["road"][k])
+        r[k] = _knots(k, v) if k in ("crown_pct", "crown_u_m") else v
+    sc["road"] = r
+    sc["structure"] = [{**copy.deepcopy(STRUCT_DEFAULTS[m["kind"]]), **m} for m in scene["structure"]]
+    return sc
+
+
 def build_world(scene: dict) -> World:
     """The :class:`~arcs.sim.world.World` of a parsed scene (deterministic).
 
     The survey's structures come first (ids 1.. in order of s), then the
     roadside objects (walls, guard rails, kerbs, piers: nothing overhead)."""
+    scene = _upgrade(scene)
     road = Road(scene["road"], scene["materials"])
     survey = [m for m in scene["structure"] if m["kind"] in SURVEY_KINDS]
     structs = [_build_structure(j, m, road, f"structure[{j}] ({m['name']})")

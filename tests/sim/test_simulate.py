@@ -277,10 +277,14 @@ def test_mixed_pixels_labelled_between_front_and_back(clean):
         tol = 0.001 + q * 0
         assert np.all(r[valid] >= m["r_front"][sel][valid] - tol)
         assert np.all(r[valid] <= m["r_back"][sel][valid] + tol)
-        # reflectivity of a mixed pixel above both unmixed neighbours
+        # reflectivity of a mixed pixel half on each surface above both
+        # unmixed neighbours; one almost wholly on the front returns about
+        # the front's (it rises smoothly from it)
         mask = tr.mixed_mask(sid, ss.ranges_mm.shape)
         higher = []
-        for s, b in zip(m["scan"][sel][valid], m["beam"][sel][valid], strict=True):
+        near_front = []
+        for s, b, w in zip(m["scan"][sel][valid], m["beam"][sel][valid], m["w"][sel][valid],
+                           strict=True):
             lo = b - 1
             while lo >= 0 and mask[s, lo]:
                 lo -= 1
@@ -289,8 +293,14 @@ def test_mixed_pixels_labelled_between_front_and_back(clean):
                 hi += 1
             if lo < 0 or hi >= mask.shape[1] or ss.ranges_mm[s, lo] == 0 or ss.ranges_mm[s, hi] == 0:
                 continue
-            higher.append(ss.rssi[s, b] > max(ss.rssi[s, lo], ss.rssi[s, hi]))
+            if 0.35 <= w <= 0.65:
+                higher.append(ss.rssi[s, b] > max(ss.rssi[s, lo], ss.rssi[s, hi]))
+            if w < 0.05:
+                front = lo if ss.ranges_mm[s, lo] < ss.ranges_mm[s, hi] else hi
+                near_front.append(ss.rssi[s, b] / max(float(ss.rssi[s, front]), 1.0))
         assert higher and np.mean(higher) > 0.9
+        if near_front:
+            assert np.median(near_front) < 1.15
 
 
 def test_a_beam_almost_wholly_on_one_surface_returns_nearly_its_own_range(clean):
