@@ -3,11 +3,16 @@
 ``arcs simulate SCENE.toml --out SESSION [--seed N] [--no-noise]`` writes a
 complete session (contract section 1: ``session.toml``, ``lms111.rec``,
 ``lms4000.rec``, ``imu.rec``, ``odometer.log``, ``vehicle.dbc``) plus
-``truth.json`` and ``truth.npz`` beside it (outside the contract).
+``truth.json`` and ``truth.npz`` beside it (outside the contract), and
+``truth_holdout.json``: the same truth in the independent validation
+sessions' format (``arcs-holdout-truth/1``), which
+``../shared/validation/score.py`` reads.
 
 Modules
 -------
 :mod:`arcs.sim.scene`     scene TOML: schema, defaults, validation; builds the world
+:mod:`arcs.sim.generate`  random scenes (``arcs simulate --random SEED``): roads, mounts,
+                          drives, structures and faults drawn from a seed
 :mod:`arcs.sim.world`     road + structures; compiled ray caster and geometry queries
 :mod:`arcs.sim.motion`    the true drive (reference point pose at 1 kHz), wheels
 :mod:`arcs.sim.scanner`   beam physics: ray casting, mixed pixels, noise, remission
@@ -23,6 +28,7 @@ arcs.sim.simulate`` the attribute ``arcs.sim.simulate`` is the module),
 load_scene``.
 """
 
+from arcs.sim.generate import random_scene
 from arcs.sim.truth import ScanTruth, Truth, load_truth
 
-__all__ = ["load_truth", "Truth", "ScanTruth"]
+__all__ = ["load_truth", "Truth", "ScanTruth", "random_scene"]

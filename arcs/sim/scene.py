@@ -24,7 +24,13 @@ between knots = clothoids); edge_width_m, separator_width_m,
 separator_dash_m [dash, gap]; paint, surface, verge (materials);
 ``[[road.line]]`` at (line index, 0 = left edge), present, width_m, dash_m
 ([] solid), phase_m, paint; ``[[road.distractor]]`` s_m [a, b], u_m [a, b],
-material (wet, debris, ...: high-remission patches).
+material (wet, debris, ...: high-remission patches); a line's gaps_m
+[[s0, s1], ...] (paint missing there).  Beyond a plane: crown_pct (scalar
+or [[s, %]]: the crown's fall on both sides, 0 = none) at crown_u_m
+(scalar or [[s, u]]), rut_depth_m / rut_width_m / rut_offsets_m (default:
+both wheel paths of every lane, 0.85 m either side of its centre),
+verge_slope_pct [left, right] rising beyond verge_from_m [left, right]
+(default 0.5 m beyond the shoulders).
 
 ``[[structure]]`` kind (barrier | overhead | bridge | tunnel), name, s_m (road
 s of its start), posted_m (sign, into [[posted]]) and per kind:
@@ -35,7 +41,14 @@ across], columns, material, pole_material.  overhead (gantry): underside_m,
 depth_m, beam_height_m, span_m, signs [{u_m, bottom_m, depth_m, material}],
 columns.  bridge: length_m, underside_m, slope_pct (deck underside along the
 road), span_m, deck_thickness_m, beams {spacing_m (0 = none), width_m,
-depth_m, first_m}, piers.  tunnel: length_m, profile [[u, h]] (ceiling
+depth_m, first_m}, piers.  bridge also skew_deg (the deck's frame turned from
+the road's tangent), cross_slope_pct (soffit across), edge_beams {width_m,
+depth_m [entry, exit]} (below the soffit), pier_spacing_m (> 0: separate
+piers of pier_size_m [along, across] instead of walls); barrier and
+overhead also skew_deg.  roadside (never overhead; not a structure of the
+survey): type wall | guardrail | kerb | pier, u_m [from, to], length_m,
+height_m, material, post_spacing_m, segment_m (pieces that follow the
+road's curve).  tunnel: length_m, profile [[u, h]] (ceiling
 above the road reference line, following the road's grade), sections
 [[xi, dh]] (ceiling offset from xi on), bulges [{xi_m, u_m, bottom_m,
 height_m, material, part}], wall_gap_m (walls beyond the shoulders),

@@ -204,3 +204,16 @@ def test_scorer_reads_the_holdout_truth(random_session, tmp_path):
                         str(tmp_path)], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stdout.strip().splitlines()[-1].startswith("SCORE structures=0/")
+
+
+def test_random_scene_is_a_scene_file():
+    """The drawn scene written as TOML (arcs simulate --random SEED
+    --write-scene FILE) parses back into the same scene."""
+    import tomllib
+
+    import tomli_w
+
+    for seed in (3, 5505):
+        doc = random_scene_doc(seed)
+        doc.pop("random")
+        assert parse_scene(tomllib.loads(tomli_w.dumps(doc))) == random_scene(seed)
