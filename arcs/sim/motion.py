@@ -12,7 +12,8 @@ the truth trajectory) is sampled from that grid by linear interpolation
 * Across: ``u_v(s)`` the lane centre, lane changes as quintic smoothsteps
   over ``length_m`` (continuous curvature).
 * The reference point (rear-axle centre on the ground at rest) moves on
-  the road surface; its heading is the direction of its plan velocity (no
+  the road surface (midway between the wheel tracks' heights where the
+  road has a crown or ruts); its heading is the direction of its plan velocity (no
   side slip at the rear axle).  The body is parallel to the local road
   plane (grade and crossfall under it, through a 50 ms low-pass) plus
   suspension: pitch and roll
@@ -177,14 +178,15 @@ def compute_drive(scene: dict, world, t0: float, rng: np.random.Generator,
     py = ra[:, 1] - u * cs
     pz = zc - cf * u
     if world.rg.shape[0] > 3:
-        # crown / ruts: the height under the reference point, and the body
-        # follows the cross slope there (a rut or a crown under the track:
-        # the mean of the two wheel tracks' heights sets the roll)
+        # crown / ruts: the vehicle stands on its wheels, so the reference
+        # point (the rear axle's centre on the ground, as on a flat floor)
+        # is midway between the two wheel tracks' heights, not on the road
+        # under it (with wheels in ruts the hump between them is higher;
+        # under a crown the crest is), and the tracks set the roll
         half = 0.5 * float(v["track_m"])
-        ex = world.road_extra(s, u)
-        pz = pz + ex[:, 0]
         el = world.road_extra(s, u - half)[:, 0]
         er = world.road_extra(s, u + half)[:, 0]
+        pz = pz + 0.5 * (el + er)
         cf = cf - (er - el) / (2 * half)
     yaw = th + np.arctan2(-du, 1.0 + u * kap)
     # local road gradient (plan): grade along T, -cf along the right normal
