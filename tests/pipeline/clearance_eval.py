@@ -726,22 +726,24 @@ def class_table(recs) -> str:
     for rec in recs:
         for f in rec["failures"]:
             for c in f["classes"]:
-                d = cnt.setdefault(c, dict(n=0, said=0, seeds=[]))
+                d = cnt.setdefault(c, dict(n=0, said=0, bnd=0, seeds=[]))
                 d["n"] += 1
-                d["said"] += bool(f.get("said"))
+                said = f.get("said") or []
+                d["said"] += any(s != "boundary_inferred" for s in said)
+                d["bnd"] += "boundary_inferred" in said
                 if rec["seed"] not in d["seeds"]:
                     d["seeds"].append(rec["seed"])
-    lines = [f"{'class':20s} {'n':>5s} {'said':>5s} {'sessions':>8s}  seeds"]
+    lines = [f"{'class':20s} {'n':>5s} {'said':>5s} {'bnd':>5s} {'sessions':>8s}  seeds"]
     for c in FAILURE_CLASSES:
         if c in cnt:
             d = cnt[c]
             sd = " ".join(str(s) for s in d["seeds"][:25]) + (" ..." if len(d["seeds"]) > 25 else "")
-            lines.append(f"{c:20s} {d['n']:5d} {d['said']:5d} {len(d['seeds']):8d}  {sd}")
+            lines.append(f"{c:20s} {d['n']:5d} {d['said']:5d} {d['bnd']:5d} {len(d['seeds']):8d}  {sd}")
     n_ok = sum(1 for r in recs if not r["failures"])
     lines.append(f"sessions without a failure: {n_ok}/{len(recs)}")
     lines.append("n: failures of the class (a lane, or a structure for kind/lane count/missed); "
-                 "said: of them, lanes that reported may_be_lower, thin_minimum, road_seen < 0.5 or "
-                 "boundary_inferred; a failure has every class that applies")
+                 "said: of them, lanes that reported may_be_lower, thin_minimum or road_seen < 0.5; "
+                 "bnd: lanes that reported boundary_inferred; a failure has every class that applies")
     return "\n".join(lines) + "\n"
 
 
@@ -755,38 +757,77 @@ def read_seeds(path) -> list[int]:
     return out
 
 
-def evaluate_random(seeds, workers=1, keep=None, out=None, log=sys.stdout):  # pragma: no cover
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {k: _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        return float(o) if np.isfinite(o) else (None if np.isnan(o) else float(np.sign(o)) * 1e300)
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
+def _from_json(o):
+    if isinstance(o, dict):
+        return {k: _from_json(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_from_json(v) for v in o]
+    if isinstance(o, float) and abs(o) >= 1e300:
+        return np.inf if o > 0 else -np.inf
+    return o
+
+
+def report_random(recs, workers=1, wall=None) -> str:
+    """The summary table and the failure classes of evaluated seeds."""
+    evals = [("random", [{k: (np.nan if v is None and k in ("real_err", "lower_by") else v)
+                          for k, v in r.items()} for r in rec["rows"]], rec["lane_err"])
+             for rec in recs if rec["rows"]]
+    text = summarize(evals) if evals else "no session processed\n"
+    text += "\n" + class_table(recs)
+    ts = [r["t_sim"] for r in recs if r.get("t_sim")]
+    tp = [r["t_proc"] for r in recs if r.get("t_proc")]
+    text += (f"\n{len(recs)} random sessions" + (f" in {wall:.0f} s wall" if wall else "")
+             + f" with {workers} worker(s) (per session: simulate "
+             f"{np.mean(ts) if ts else float('nan'):.1f} s, process {np.mean(tp) if tp else float('nan'):.1f} s)\n")
+    return text
+
+
+def evaluate_random(seeds, workers=1, keep=None, out=None, records=None,
+                    log=sys.stdout):  # pragma: no cover
     """Simulate, process and score random seeds; prints each failure with its
-    seed as it comes, then the summary table and the failure classes."""
+    seed as it comes, then the summary table and the failure classes.
+    ``records``: a JSON-lines file each session's rows and failures are
+    appended to (``--tabulate`` makes the table of several runs' records)."""
+    import json as _json
     import time
 
     t0 = time.perf_counter()
     jobs = [(int(s), keep) for s in seeds]
     recs = []
+
+    def done(rec):
+        recs.append(rec)
+        _print_rec(rec, log)
+        if records:
+            with open(records, "a") as fh:
+                fh.write(_json.dumps(_jsonable(rec)) + "\n")
+
     if workers > 1:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         with ctx.Pool(workers, maxtasksperchild=20) as pool:
-            it = pool.imap_unordered(_eval_seed, jobs)
-            for rec in it:
-                recs.append(rec)
-                _print_rec(rec, log)
+            for rec in pool.imap_unordered(_eval_seed, jobs):
+                done(rec)
     else:
         for j in jobs:
-            rec = _eval_seed(j)
-            recs.append(rec)
-            _print_rec(rec, log)
+            done(_eval_seed(j))
     recs.sort(key=lambda r: r["seed"])
-    wall = time.perf_counter() - t0
-    evals = [("random", r["rows"], r["lane_err"]) for r in recs if r["rows"]]
-    text = summarize(evals) if evals else "no session processed\n"
-    text += "\n" + class_table(recs)
-    ts = [r["t_sim"] for r in recs if r["t_sim"]]
-    tp = [r["t_proc"] for r in recs if r["t_proc"]]
-    text += (f"\n{len(recs)} random sessions in {wall:.0f} s wall with {workers} worker(s)"
-             f" (per session: simulate {np.mean(ts) if ts else float('nan'):.1f} s, process "
-             f"{np.mean(tp) if tp else float('nan'):.1f} s)\n")
+    text = report_random(recs, workers, time.perf_counter() - t0)
     print(text, file=log, flush=True)
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -820,12 +861,30 @@ def main(argv=None):  # pragma: no cover
     ap.add_argument("--first", type=int, default=1, help="first seed of --random N without --seeds")
     ap.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     ap.add_argument("--keep", default=None, help="keep the simulated sessions in this folder")
+    ap.add_argument("--records", default=None,
+                    help="append every random session's rows and failures to this JSON-lines file")
+    ap.add_argument("--tabulate", nargs="+", default=None, metavar="RECORDS",
+                    help="only print the table of --records files (several runs together)")
     a = ap.parse_args(argv)
+    if a.tabulate:
+        import json as _json
+
+        recs = {}
+        for f in a.tabulate:
+            for ln in Path(f).read_text().splitlines():
+                if ln.strip():
+                    rec = _from_json(_json.loads(ln))
+                    recs[rec["seed"]] = rec
+        text = report_random([recs[k] for k in sorted(recs)])
+        print(text)
+        if a.out:
+            Path(a.out).write_text(text)
+        return
     if a.random is not None or a.seeds:
         seeds = read_seeds(a.seeds) if a.seeds else list(range(a.first, a.first + (a.random or 0)))
         if a.random is not None:
             seeds = seeds[:a.random]
-        evaluate_random(seeds, workers=a.workers, keep=a.keep, out=a.out)
+        evaluate_random(seeds, workers=a.workers, keep=a.keep, out=a.out, records=a.records)
         return
     if not a.sessions:
         ap.error("give session folders, or --random N / --seeds FILE")

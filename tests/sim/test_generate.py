@@ -217,3 +217,38 @@ def test_random_scene_is_a_scene_file():
         doc = random_scene_doc(seed)
         doc.pop("random")
         assert parse_scene(tomllib.loads(tomli_w.dumps(doc))) == random_scene(seed)
+
+
+def test_failures_are_sorted_into_classes():
+    """The random evaluation's classes (tests.pipeline.clearance_eval.classify)."""
+    from tests.pipeline.clearance_eval import classify
+
+    meta = {"structures": [{"id": 1, "kind": "bridge", "name": "b", "start_chainage_m": 10.0,
+                            "end_chainage_m": 20.0,
+                            "lanes": [{"lane": 1, "lane_from_m": 0.0, "lane_to_m": 3.5},
+                                      {"lane": 2, "lane_from_m": 3.5, "lane_to_m": 7.0}]},
+                           {"id": 2, "kind": "overhead", "name": "g", "start_chainage_m": 50.0,
+                            "end_chainage_m": 51.0,
+                            "lanes": [{"lane": 1, "lane_from_m": 0.0, "lane_to_m": 7.0}]}]}
+    res = {"structures": [{"id": 1, "kind": "tunnel", "start_chainage_m": 10.2, "end_chainage_m": 19.8,
+                           "lanes": [{"lane": 1, "offset_from_left_border_m": 1.0,
+                                      "road_seen": 0.1},
+                                     {"lane": 2, "offset_from_left_border_m": 9.0}]},
+                          {"id": 2, "kind": "bridge", "start_chainage_m": 90.0, "end_chainage_m": 95.0,
+                           "lanes": []}]}
+    good = dict(ch_tied_err=0.1, off_tied_err=0.05, dense_err=0.0, real_err=0.0)
+    rows = [dict(good, structure=1, kind="bridge", lane=1, true_scanned=5.0, err=-0.04, unc=0.005),
+            dict(good, structure=1, kind="bridge", lane=2, true_scanned=5.0, err=0.03, unc=0.005,
+                 off_tied_err=5.0, dense_err=0.08),
+            dict(structure=2, kind="overhead", lane=1, true_scanned=5.5, err=None)]
+    lane_err = {"structures_invented": 1}
+    fails = classify(meta, res, rows, lane_err)
+    by = {(f["structure"], f["lane"]): f for f in fails}
+    assert by[(None, None)]["cls"] == "invented structure"
+    assert by[(1, None)]["classes"] == ["wrong kind"]
+    assert by[(1, 1)]["classes"] == ["unseen road"] and by[(1, 1)]["said"] == ["road_seen=0.10"]
+    assert by[(1, 2)]["classes"] == ["thin part", "lane over a wall", "wrong place", "sigma"]
+    assert by[(2, None)]["cls"] == "structure missed"
+    # a lane within 15 mm, at the right place, is no failure
+    rows[0]["err"] = 0.01
+    assert (1, 1) not in {(f["structure"], f["lane"]) for f in classify(meta, res, rows, {})}
