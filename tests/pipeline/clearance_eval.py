@@ -859,6 +859,7 @@ def main(argv=None):  # pragma: no cover
     ap.add_argument("--seeds", default=None, help="file of seeds (one a line), e.g. "
                                                   "tests/pipeline/random_seeds.txt; with --random N: its first N")
     ap.add_argument("--first", type=int, default=1, help="first seed of --random N without --seeds")
+    ap.add_argument("--skip", type=int, default=0, help="with --seeds: leave out the file's first K seeds")
     ap.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     ap.add_argument("--keep", default=None, help="keep the simulated sessions in this folder")
     ap.add_argument("--records", default=None,
@@ -881,7 +882,7 @@ def main(argv=None):  # pragma: no cover
             Path(a.out).write_text(text)
         return
     if a.random is not None or a.seeds:
-        seeds = read_seeds(a.seeds) if a.seeds else list(range(a.first, a.first + (a.random or 0)))
+        seeds = read_seeds(a.seeds)[a.skip:] if a.seeds else list(range(a.first, a.first + (a.random or 0)))
         if a.random is not None:
             seeds = seeds[:a.random]
         evaluate_random(seeds, workers=a.workers, keep=a.keep, out=a.out, records=a.records)
