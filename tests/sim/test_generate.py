@@ -252,3 +252,22 @@ def test_failures_are_sorted_into_classes():
     # a lane within 15 mm, at the right place, is no failure
     rows[0]["err"] = 0.01
     assert (1, 1) not in {(f["structure"], f["lane"]) for f in classify(meta, res, rows, {})}
+
+
+def test_cli_random_needs_exactly_one_scene(tmp_path):
+    from click.testing import CliRunner
+
+    from arcs.errors import ConfigError
+    from arcs.sim.cli import simulate_cmd
+
+    r = CliRunner().invoke(simulate_cmd, ["--out", str(tmp_path / "a")])
+    assert isinstance(r.exception, ConfigError) and "--random SEED" in str(r.exception)
+    r = CliRunner().invoke(simulate_cmd, ["x.toml", "--random", "3", "--out", str(tmp_path / "b")])
+    assert isinstance(r.exception, ConfigError) and "not both" in str(r.exception)
+    r = CliRunner().invoke(simulate_cmd, ["--random", "3", "--duration", "0.4", "--out",
+                                          str(tmp_path / "c"), "--write-scene", str(tmp_path / "s.toml")])
+    assert r.exit_code == 0, r.output
+    import tomllib
+    with open(tmp_path / "s.toml", "rb") as fh:
+        assert parse_scene(tomllib.load(fh)) == random_scene(3)
+    assert (tmp_path / "c" / HOLDOUT_NAME).is_file()
