@@ -672,6 +672,13 @@ def classify(truth_meta, results, rows, lane_err):
     return out
 
 
+def _worker_init():  # pragma: no cover - a pool's worker
+    """One compiled-kernel thread per worker: the workers share the cores."""
+    import numba
+
+    numba.set_num_threads(1)
+
+
 def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
     """Simulate, process and score one random seed (a worker)."""
     import json as _json
@@ -820,7 +827,7 @@ def evaluate_random(seeds, workers=1, keep=None, out=None, records=None,
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, maxtasksperchild=20) as pool:
+        with ctx.Pool(workers, initializer=_worker_init, maxtasksperchild=20) as pool:
             for rec in pool.imap_unordered(_eval_seed, jobs):
                 done(rec)
     else:
