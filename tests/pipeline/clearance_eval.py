@@ -788,6 +788,37 @@ def _from_json(o):
     return o
 
 
+BY_DIMENSION = ("lanes", "cross_section", "blind_sector", "paint", "roadside", "structures", "drive")
+
+
+def dimension_table(recs) -> str:
+    """Lanes failing by what the scene drew (arcs.sim.generate.scene_dimensions):
+    which dimensions the failures come with."""
+    from arcs.sim.generate import scene_dimensions
+
+    agg = {}
+    for rec in recs:
+        if not rec["rows"]:
+            continue
+        failed = {(f["structure"], f["lane"]) for f in rec["failures"]}
+        n = len(rec["rows"])
+        bad = sum(1 for r in rec["rows"] if (r["structure"], r["lane"]) in failed
+                  or (r["structure"], None) in failed)
+        dims = scene_dimensions(rec["seed"])
+        for d in BY_DIMENSION:
+            for v in dims.get(d, []):
+                a = agg.setdefault((d, str(v)), [0, 0, 0])
+                a[0] += 1
+                a[1] += n
+                a[2] += bad
+    lines = [f"{'dimension':14s} {'value':16s} {'sessions':>8s} {'lanes':>6s} {'failing':>8s}"]
+    for (d, v), (s, n, b) in sorted(agg.items()):
+        lines.append(f"{d:14s} {v:16s} {s:8d} {n:6d} {b / max(n, 1):8.2f}")
+    lines.append("failing: fraction of the lanes of those sessions that fail (a lane fails with its "
+                 "structure's wrong kind / lane count too)")
+    return "\n".join(lines) + "\n"
+
+
 def report_random(recs, workers=1, wall=None) -> str:
     """The summary table and the failure classes of evaluated seeds."""
     evals = [("random", [{k: (np.nan if v is None and k in ("real_err", "lower_by") else v)
@@ -795,6 +826,7 @@ def report_random(recs, workers=1, wall=None) -> str:
              for rec in recs if rec["rows"]]
     text = summarize(evals) if evals else "no session processed\n"
     text += "\n" + class_table(recs)
+    text += "\n" + dimension_table(recs)
     ts = [r["t_sim"] for r in recs if r.get("t_sim")]
     tp = [r["t_proc"] for r in recs if r.get("t_proc")]
     text += (f"\n{len(recs)} random sessions" + (f" in {wall:.0f} s wall" if wall else "")
