@@ -744,7 +744,7 @@ def class_table(recs) -> str:
     for c in FAILURE_CLASSES:
         if c in cnt:
             d = cnt[c]
-            sd = " ".join(str(s) for s in d["seeds"][:25]) + (" ..." if len(d["seeds"]) > 25 else "")
+            sd = " ".join(str(s) for s in sorted(d["seeds"])[:25]) + (" ..." if len(d["seeds"]) > 25 else "")
             lines.append(f"{c:20s} {d['n']:5d} {d['said']:5d} {d['bnd']:5d} {len(d['seeds']):8d}  {sd}")
     n_ok = sum(1 for r in recs if not r["failures"])
     lines.append(f"sessions without a failure: {n_ok}/{len(recs)}")
