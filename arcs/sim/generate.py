@@ -346,8 +346,11 @@ def random_scene_doc(seed: int) -> dict:
     turn = 0.0
     side = "down"
     if chance(0.4):
-        side = "left" if chance(0.5) else "right"
-        turn = u(15.0, 45.0, 1) * (1 if side == "left" else -1)
+        positive = chance(0.5)
+        turn = u(15.0, 45.0, 1) * (1 if positive else -1)
+        # turned positively about the scanner's axis (backwards along the
+        # vehicle), the blind sector moves to the vehicle's right
+        side = "right" if turn > 0 else "left"
     drawn["blind_sector"].add(side)
     rpy111 = _turned_mount(turn)
     bs = [u(-0.3, 0.3, 3), u(-0.3, 0.3, 3), u(-0.4, 0.4, 3)]
@@ -404,8 +407,9 @@ def random_scene_doc(seed: int) -> dict:
 
 def _turned_mount(turn_deg: float) -> list:
     """The profile scanner's rpy (nominal [90, 0, -90]: the blind sector
-    straight down) turned about its scan axis by ``turn_deg``: the blind
-    sector to one side."""
+    straight down) turned about its scan axis (the sensor's z, pointing
+    backwards) by ``turn_deg``: the blind sector to the vehicle's right for
+    a positive turn, to its left for a negative one."""
     if not turn_deg:
         return [90.0, 0.0, -90.0]
     from scipy.spatial.transform import Rotation

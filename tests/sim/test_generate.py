@@ -271,3 +271,19 @@ def test_cli_random_needs_exactly_one_scene(tmp_path):
     with open(tmp_path / "s.toml", "rb") as fh:
         assert parse_scene(tomllib.load(fh)) == random_scene(3)
     assert (tmp_path / "c" / HOLDOUT_NAME).is_file()
+
+
+def test_blind_sector_side_is_where_it_points():
+    from arcs.session import rot_rpy
+
+    seen = set()
+    for seed in range(60):
+        doc = random_scene_doc(seed)
+        side = doc["random"]["blind_sector"][0]
+        R = rot_rpy(np.radians(doc["sensor"][0]["rpy_deg"]))
+        centre = R @ [0.0, -1.0, 0.0]          # sensor angle 270 deg: the blind sector's middle
+        y = centre[1]                           # vehicle y: left positive
+        assert centre[2] < -0.7                 # it still looks down
+        assert {"down": abs(y) < 1e-6, "left": y > 0.2, "right": y < -0.2}[side], (seed, side, y)
+        seen.add(side)
+    assert seen == {"down", "left", "right"}
