@@ -564,7 +564,8 @@ FAILURE_CLASSES = {
     "lane missing": "a lane the scanners saw has no clearance",
     "invented lane": "a lane reported that the truth does not have",
     "thin part": "reads > 50 mm above the real minimum over the lane (a part between scans)",
-    "lane over a wall": "the lane's minimum lies outside the true lane (by > 0.3 m)",
+    "lane over a wall": "the lane's minimum lies outside the true lane by > 0.3 m (over a wall, a verge "
+                        "or the next lane)",
     "wrong place": "minimum more than 1 m along or 0.3 m across from any place tied with the true one",
     "unseen road": "the error sits on a lane whose road the pipeline says it did not see",
     "error": "outside 15 mm (and outside 2 sigma) with none of the above",
