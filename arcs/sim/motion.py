@@ -12,7 +12,8 @@ the truth trajectory) is sampled from that grid by linear interpolation
 * Across: ``u_v(s)`` the lane centre, lane changes as quintic smoothsteps
   over ``length_m`` (continuous curvature).
 * The reference point (rear-axle centre on the ground at rest) moves on
-  the road surface; its heading is the direction of its plan velocity (no
+  the road surface (midway between the wheel tracks' heights where the
+  road has a crown or ruts); its heading is the direction of its plan velocity (no
   side slip at the rear axle).  The body is parallel to the local road
   plane (the crossfall under it and the grade half a wheelbase ahead, the
   chord from the rear wheels to the front ones; through a 50 ms low-pass) plus
@@ -177,6 +178,17 @@ def compute_drive(scene: dict, world, t0: float, rng: np.random.Generator,
     px = ra[:, 0] + u * sn
     py = ra[:, 1] - u * cs
     pz = zc - cf * u
+    if world.rg.shape[0] > 3:
+        # crown / ruts: the vehicle stands on its wheels, so the reference
+        # point (the rear axle's centre on the ground, as on a flat floor)
+        # is midway between the two wheel tracks' heights, not on the road
+        # under it (with wheels in ruts the hump between them is higher;
+        # under a crown the crest is), and the tracks set the roll
+        half = 0.5 * float(v["track_m"])
+        el = world.road_extra(s, u - half)[:, 0]
+        er = world.road_extra(s, u + half)[:, 0]
+        pz = pz + 0.5 * (el + er)
+        cf = cf - (er - el) / (2 * half)
     yaw = th + np.arctan2(-du, 1.0 + u * kap)
     # local road gradient (plan): grade along T, -cf along the right normal;
     # the body rests on both axles, so its pitch is the chord's from the
@@ -197,7 +209,12 @@ def compute_drive(scene: dict, world, t0: float, rng: np.random.Generator,
     sus = v["suspension"]
     ph = rng.uniform(0, 2 * np.pi, 3)
     speed_path = vs * np.hypot(1.0 + u * kap, du)
-    curv_path = np.gradient(yaw, s) if np.ptp(s) > 0 else np.zeros_like(s)
+    if np.all(np.diff(s) > 0) or np.ptp(s) == 0:
+        curv_path = np.gradient(yaw, s) if np.ptp(s) > 0 else np.zeros_like(s)
+    else:
+        # the vehicle stops: curvature from the rates where it moves
+        ds_dt = np.gradient(s, DT)
+        curv_path = np.where(ds_dt > 0.05, np.gradient(yaw, DT) / np.maximum(ds_dt, 0.05), 0.0)
     a_lat = speed_path ** 2 * curv_path
     # the body answers accelerations through the (damped) suspension: a
     # 0.1 s low-pass, which also keeps the road table's piecewise heading
