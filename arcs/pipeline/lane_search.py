@@ -114,13 +114,59 @@ def _candidates(ck, hq, v, n_all: int, n_bin: int, bin_m: float):
     low = np.argpartition(q, n_all - 1)[:n_all]
     if n_bin <= 0:
         return ck[low]
-    b = np.floor(np.asarray(v[ck], float) / bin_m).astype(np.int64)
-    o = np.lexsort((q, b))                       # by band, then lowest first
-    bs = b[o]
-    first = np.r_[0, np.flatnonzero(bs[1:] != bs[:-1]) + 1]
-    rank = np.arange(o.size) - np.repeat(first, np.diff(np.r_[first, o.size]))
-    pick = np.union1d(low, o[rank < n_bin])
-    return ck[pick]
+    vb = np.asarray(v[ck], float) / bin_m
+    if not np.isfinite(vb).all():                # (never for stored points) the sorting way
+        b = np.floor(vb).astype(np.int64)
+        o = np.lexsort((q, b))                   # by band, then lowest first
+        bs = b[o]
+        first = np.r_[0, np.flatnonzero(bs[1:] != bs[:-1]) + 1]
+        rank = np.arange(o.size) - np.repeat(first, np.diff(np.r_[first, o.size]))
+        return ck[np.union1d(low, o[rank < n_bin])]
+    # the n_bin lowest of every band in one pass (a tunnel lane holds
+    # millions of points: sorting them all by band and height took most of
+    # the per-lane search); the same points as that sort, ties to the earlier
+    b = np.floor(vb).astype(np.int64)
+    pick = np.zeros(ck.size, np.bool_)
+    pick[low] = True
+    _lowest_per_band(q, b - b.min(), int(b.max() - b.min()) + 1, int(n_bin), pick)
+    return ck[np.flatnonzero(pick)]
+
+
+@njit(cache=True)
+def _lowest_per_band(q, band, n_bands, k, pick):
+    """Mark in ``pick`` the ``k`` lowest ``q`` of every band (0 ..
+    n_bands - 1): what a stable sort by (band, q) then its first ``k`` per
+    band gives (NaN after every number, ties to the lower index)."""
+    kq = np.empty((n_bands, k))
+    ki = np.empty((n_bands, k), np.int64)
+    cnt = np.zeros(n_bands, np.int64)
+    for i in range(q.size):
+        g = band[i]
+        x = q[i]
+        c = cnt[g]
+        if c == k:
+            w = kq[g, k - 1]
+            # not lower than the band's k-th lowest: out (an equal one came first)
+            if x != x or (w == w and not x < w):
+                continue
+            c = k - 1
+        else:
+            cnt[g] = c + 1
+        # insert after every kept one not above it (they came first)
+        j = c
+        while j > 0:
+            y = kq[g, j - 1]
+            if x == x and (y != y or x < y):
+                kq[g, j] = y
+                ki[g, j] = ki[g, j - 1]
+                j -= 1
+            else:
+                break
+        kq[g, j] = x
+        ki[g, j] = i
+    for g in range(n_bands):
+        for j in range(cnt[g]):
+            pick[ki[g, j]] = True
 
 
 @njit(cache=True)

@@ -107,3 +107,43 @@ def test_edge_adjacent_marks_the_scan_neighbours_of_removed_beams():
     assert np.array_equal(np.argwhere(e), [[0, 2], [0, 4], [1, 1]])
     c = SimpleNamespace(mixed=mixed, extra={})
     assert np.array_equal(np.argwhere(C._edge_adjacent(c)), [[0, 2], [0, 4]])
+
+
+def _candidates_by_sorting(ck, hq, v, n_all, n_bin, bin_m):
+    """The per-lane candidates as a stable sort by (band, height) gives them."""
+    q = np.asarray(hq[ck], float)
+    low = np.argpartition(q, n_all - 1)[:n_all]
+    b = np.floor(np.asarray(v[ck], float) / bin_m).astype(np.int64)
+    o = np.lexsort((q, b))
+    bs = b[o]
+    first = np.r_[0, np.flatnonzero(bs[1:] != bs[:-1]) + 1]
+    rank = np.arange(o.size) - np.repeat(first, np.diff(np.r_[first, o.size]))
+    return ck[np.union1d(low, o[rank < n_bin])]
+
+
+@pytest.mark.parametrize("case", ["plain", "ties", "nan", "descending"])
+def test_candidates_are_the_lowest_per_band(case):
+    """The one-pass selection of the lowest points per band across the lane
+    picks exactly what sorting all of them by band and height picks (ties
+    to the earlier point, NaN heights last)."""
+    from arcs.pipeline.lane_search import _candidates
+
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        m = int(rng.integers(200, 4000))
+        ck = np.sort(rng.choice(m, int(rng.integers(100, m)), replace=False))
+        hq = rng.normal(5.0, 0.3, m).astype(np.float32)
+        v = rng.uniform(-6.0, 6.0, m).astype(np.float32)
+        if case == "ties":
+            hq = np.round(hq, 1).astype(np.float32)
+            v = np.round(v).astype(np.float32)
+        elif case == "nan":
+            hq[rng.random(m) < 0.2] = np.nan
+        elif case == "descending":
+            hq = np.sort(hq)[::-1].copy()
+        n_all, n_bin = int(rng.integers(1, 50)), int(rng.integers(1, 45))
+        got = _candidates(ck, hq, v, n_all, n_bin, 0.5)
+        assert np.array_equal(got, _candidates_by_sorting(ck, hq, v, n_all, n_bin, 0.5))
+        # every band across the lane holding points has candidates
+        b = np.floor(v[got] / 0.5)
+        assert np.unique(b).size == np.unique(np.floor(v[ck] / 0.5)).size
