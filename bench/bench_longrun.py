@@ -166,10 +166,15 @@ def baseline_tree() -> Path | None:
     """A checkout of the baseline revision (``ARCS_BENCH_BASELINE``, default
     the end of session 1, before the streaming/speed work of issue 7) under
     build/bench/, made with ``git worktree``; None when git cannot."""
-    rev = os.environ.get("ARCS_BENCH_BASELINE", BASELINE_REV)
+    return checkout(os.environ.get("ARCS_BENCH_BASELINE", BASELINE_REV), "baseline")
+
+
+def checkout(rev: str, prefix: str) -> Path | None:
+    """A ``git worktree`` of revision ``rev`` at build/bench/PREFIX-REV (made
+    once); None for rev "" or "none", or when git cannot."""
     if rev in ("", "none"):
         return None
-    tree = CACHE / f"baseline-{rev}"
+    tree = CACHE / f"{prefix}-{rev}"
     if (tree / "arcs" / "__init__.py").is_file():
         return tree
     try:

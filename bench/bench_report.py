@@ -67,18 +67,9 @@ def _copies(src: Path) -> tuple[Path, Path, int]:
 
 
 def _tree(rev: str) -> Path | None:
-    if rev in ("", "none"):
-        return None
-    tree = CACHE / f"report-baseline-{rev}"
-    if (tree / "arcs" / "__init__.py").is_file():
-        return tree
-    try:
-        subprocess.run(["git", "worktree", "add", "--detach", "-f", str(tree), rev], cwd=ROOT,
-                       check=True, capture_output=True)
-    except (OSError, subprocess.CalledProcessError) as err:
-        print(f"  no baseline checkout of {rev} ({err}); baseline skipped")
-        return None
-    return tree
+    from bench.bench_longrun import checkout
+
+    return checkout(rev, "report-baseline")
 
 
 def render(folder: Path, code: Path) -> dict:
