@@ -78,10 +78,10 @@ def scored(request, tmp_path_factory):
 
 
 def test_every_structure_and_lane_passes_the_scorer(scored):
-    """Every structure found with its kind, nothing invented, every lane
-    within 15 mm of the sampled truth (or 2 sigma where the minimum rests on
-    one or two beams), none over 3 sigma high, chainage within 1 m and
-    offset within 0.3 m."""
+    """The scorer's verdict: every structure found with its kind, nothing
+    invented, every lane within 15 mm of the sampled truth or within 2 of
+    its stated sigma (sigma itself at most 15 mm), none over 3 sigma high,
+    chainage within 1 m and offset within 0.3 m."""
     assert scored["verdict"] == "VERDICT pass", scored["table"]
     assert scored["rc"] == 0
 
