@@ -72,6 +72,19 @@ _NEWTON = 4
 # ---------------------------------------------------------------------------
 
 @numba.njit(cache=True, nogil=True, inline="always")
+def _segment(s, rg):
+    """The table segment ``i`` holding ``s`` and the fraction ``t`` along it
+    (``rg`` = (s_first, ds, n); the end segments extend beyond the table)."""
+    f = (s - rg[0]) / rg[1]
+    i = int(math.floor(f))
+    if i < 0:
+        i = 0
+    elif i > int(rg[2]) - 2:
+        i = int(rg[2]) - 2
+    return i, f - i
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
 def _road_at(s, rg, rd):
     """Interpolate the road at ``s``: (x, y, theta, zc, grade, cf, kappa).
 
@@ -79,15 +92,8 @@ def _road_at(s, rg, rd):
     cos theta, sin theta.
     Beyond the table the end segment is extrapolated (linearly in theta).
     """
-    s_first, ds, n = rg[0], rg[1], int(rg[2])
-    f = (s - s_first) / ds
-    i = int(math.floor(f))
-    if i < 0:
-        i = 0
-    elif i > n - 2:
-        i = n - 2
-    t = f - i
-    h = ds
+    i, t = _segment(s, rg)
+    h = rg[1]
     x0, y0, th0, z0, g0, c0 = rd[i, 0], rd[i, 1], rd[i, 2], rd[i, 3], rd[i, 4], rd[i, 5]
     x1, y1, th1, z1, g1, c1 = (rd[i + 1, 0], rd[i + 1, 1], rd[i + 1, 2], rd[i + 1, 3],
                                rd[i + 1, 4], rd[i + 1, 5])
@@ -113,14 +119,7 @@ def _extra_at(s, u, rg, rd):
     added to ``zc - cf u`` and its derivative across (0, 0 for a plane)."""
     if rg.shape[0] <= 3:
         return 0.0, 0.0
-    s_first, ds, n = rg[0], rg[1], int(rg[2])
-    f = (s - s_first) / ds
-    i = int(math.floor(f))
-    if i < 0:
-        i = 0
-    elif i > n - 2:
-        i = n - 2
-    t = f - i
+    i, t = _segment(s, rg)
     k = rd[i, 8] + t * (rd[i + 1, 8] - rd[i, 8])
     uc = rd[i, 9] + t * (rd[i + 1, 9] - rd[i, 9])
     dz = 0.0
@@ -183,14 +182,8 @@ def _road_z_plan(px, py, s_guess, rg, rd):
 @numba.njit(cache=True, nogil=True, inline="always")
 def _zc_at(s, rg, rd):
     """Road reference elevation and grade at s (the z part of _road_at)."""
-    s_first, ds, n = rg[0], rg[1], int(rg[2])
-    f = (s - s_first) / ds
-    i = int(math.floor(f))
-    if i < 0:
-        i = 0
-    elif i > n - 2:
-        i = n - 2
-    t = f - i
+    i, t = _segment(s, rg)
+    ds = rg[1]
     t2 = t * t
     t3 = t2 * t
     z = ((2 * t3 - 3 * t2 + 1) * rd[i, 3] + (t3 - 2 * t2 + t) * ds * rd[i, 4]
