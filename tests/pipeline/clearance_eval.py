@@ -714,13 +714,25 @@ def _worker_init():  # pragma: no cover - a pool's worker
     numba.set_num_threads(1)
 
 
+def _aborted(rec: dict, cls: str, err: Exception, tmp: Path) -> dict:
+    """``rec`` for a seed whose simulation or processing raised ``err``: one
+    failure of class ``cls`` with the traceback; the scratch folder removed."""
+    import shutil
+    import traceback
+
+    rec["failures"] = [dict(structure=None, kind=None, lane=None, cls=cls, classes=[cls],
+                            said=[], detail=f"{type(err).__name__}: {err}"[:300])]
+    rec["trace"] = traceback.format_exc()
+    shutil.rmtree(tmp, ignore_errors=True)
+    return rec
+
+
 def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
     """Simulate, process and score one random seed (a worker)."""
     import json as _json
     import shutil
     import tempfile
     import time
-    import traceback
 
     seed, keep = args
     t0 = time.perf_counter()
@@ -733,21 +745,13 @@ def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
 
         simulate(None, sess, seed=seed, scene=random_scene(seed), overwrite=True)
     except Exception as err:  # noqa: BLE001 - reported as a class
-        rec["failures"] = [dict(structure=None, kind=None, lane=None, cls="sim error", classes=["sim error"],
-                                said=[], detail=f"{type(err).__name__}: {err}"[:300])]
-        rec["trace"] = traceback.format_exc()
-        shutil.rmtree(tmp, ignore_errors=True)
-        return rec
+        return _aborted(rec, "sim error", err, tmp)
     rec["t_sim"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     try:
         res, _an, analysis = run_session(sess, tmp / "out")
     except Exception as err:  # noqa: BLE001 - reported as a class
-        rec["failures"] = [dict(structure=None, kind=None, lane=None, cls="crash", classes=["crash"],
-                                said=[], detail=f"{type(err).__name__}: {err}"[:300])]
-        rec["trace"] = traceback.format_exc()
-        shutil.rmtree(tmp, ignore_errors=True)
-        return rec
+        return _aborted(rec, "crash", err, tmp)
     rec["t_proc"] = time.perf_counter() - t1
     try:
         rows, lane_err = compare(sess, res, analysis)
