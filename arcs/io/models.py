@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from arcs.errors import ArcsError
+from arcs.io.atomic import atomic_output, atomic_write_text, partial_path  # noqa: F401 (re-exported)
 
 __all__ = ["PlyWriter", "LasWriter", "write_ply", "write_las", "write_meshes",
            "read_ply", "ply_to_las", "LAS_CLASS", "las_classes", "unix_to_adjusted_gps"]
@@ -110,35 +111,6 @@ def _columns(path, xyz, remission, cls):
     if len(rem) != n or len(c) != n:
         raise ArcsError(f"{path}: xyz has {n} points but remission has {len(rem)} and cls {len(c)}")
     return xyz, rem, c
-
-
-def partial_path(path) -> Path:
-    """Where an output is written until it is complete: ``.NAME.partial``
-    beside it, renamed to ``NAME`` when done (an interrupted or failed
-    write never leaves a truncated file under the final name)."""
-    path = Path(path)
-    return path.with_name(f".{path.name}.partial")
-
-
-@contextlib.contextmanager
-def atomic_output(path, mode: str = "wb", **kw):
-    """``open`` of ``path`` written under :func:`partial_path` and renamed
-    on success; on any failure the partial file is removed."""
-    path = Path(path)
-    tmp = partial_path(path)
-    try:
-        with open(tmp, mode, **kw) as fh:
-            yield fh
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path, text: str, encoding: str = "utf-8") -> Path:
-    with atomic_output(path, "w", encoding=encoding) as fh:
-        fh.write(text)
-    return Path(path)
 
 
 class PlyWriter:

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
 
 import numba
 import numpy as np
 
+from arcs.io.atomic import atomic_output
 from arcs.pipeline.quality import jsonable
 from arcs.pipeline.types import CLS_OVERHEAD
 
@@ -99,42 +99,29 @@ def _points_table(c, ok, schema):
     return pa.Table.from_arrays(cols, schema=schema)
 
 
-def _partial(path: Path) -> Path:
-    return path.with_name(f".{path.name}.partial")
-
-
 def _write_text(path: Path, text: str) -> None:
     """Write under a partial name, rename when complete."""
-    tmp = _partial(path)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_output(path, "w") as fh:
+        fh.write(text)
 
 
 def _write_csv(path: Path, structures) -> None:
-    tmp = _partial(path)
-    try:
-        _write_csv_to(tmp, structures)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_output(path, "w", newline="") as fh:
+        _write_csv_rows(fh, structures)
 
 
-def _write_csv_to(path: Path, structures) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
-        w.writeheader()
-        for s in structures:
-            for lane in s.get("lanes", []):
-                row = {"structure_id": s.get("id"), "kind": s.get("kind"),
-                       "start_chainage_m": s.get("start_chainage_m"),
-                       "end_chainage_m": s.get("end_chainage_m")}
-                row.update(lane)
-                row["may_be_lower_by_m"] = (lane.get("may_be_lower") or {}).get("by_m", "")
-                row["without"] = ";".join(lane.get("without") or ())
-                w.writerow(row)
+def _write_csv_rows(fh, structures) -> None:
+    w = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    w.writeheader()
+    for s in structures:
+        for lane in s.get("lanes", []):
+            row = {"structure_id": s.get("id"), "kind": s.get("kind"),
+                   "start_chainage_m": s.get("start_chainage_m"),
+                   "end_chainage_m": s.get("end_chainage_m")}
+            row.update(lane)
+            row["may_be_lower_by_m"] = (lane.get("may_be_lower") or {}).get("by_m", "")
+            row["without"] = ";".join(lane.get("without") or ())
+            w.writerow(row)
 
 
 def _write_details(out: Path, details) -> None:

@@ -49,6 +49,7 @@ import numba
 import numpy as np
 
 from arcs.errors import ArcsError
+from arcs.io.atomic import partial_path
 from arcs.pipeline import coverage as _cov
 from arcs.pipeline.georef import beam_angles, georeference, rows_with_echo, sensor_origins
 from arcs.pipeline.global_pass import _global_pass
@@ -56,7 +57,6 @@ from arcs.pipeline.outputs import (
     CSV_FIELDS,  # noqa: F401  (re-exported)
     _model_keep,
     _model_points,
-    _partial,
     _points_table,
     _write_csv,
     _write_details,
@@ -284,7 +284,7 @@ def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer, w
                                ("t", pa.float64()), ("x", pa.float64()), ("y", pa.float64()),
                                ("z", pa.float64()), ("range_m", pa.float32()),
                                ("remission", pa.float32()), ("mixed", pa.bool_()), ("cls", pa.uint8())])
-        pq_writer = pq.ParquetWriter(_partial(out / "points.parquet"), pq_schema)
+        pq_writer = pq.ParquetWriter(partial_path(out / "points.parquet"), pq_schema)
     ply = None
     if models is not None:
         ply = models.PlyWriter(out / "model.ply", comment=f"ARCS {__version__} session {session.id}")
@@ -396,7 +396,7 @@ def _process(session, out: Path, opts: ProcessOptions, t_start, timer: _Timer, w
         if pq_writer is not None:
             pq_writer.close()
             if ok:
-                os.replace(_partial(out / "points.parquet"), out / "points.parquet")
+                os.replace(partial_path(out / "points.parquet"), out / "points.parquet")
         if ply is not None:
             if ok:
                 ply.close()
