@@ -104,32 +104,34 @@ def _s_of(ov, idx):
     return ov["sh"][idx] + ov["ds"][idx]
 
 
-def _candidates(ck, hq, v, n_all: int, n_bin: int, bin_m: float):
-    """The points ``ck`` that get a local fit: the ``n_all`` lowest by the
-    quick clearance ``hq``, and the ``n_bin`` lowest of every ``bin_m``
-    band across the road (lateral ``v``)."""
+def _candidates(ck, hq, v, n_all: int, n_bin: int, bin_m: float, also=()):
+    """The points ``ck`` that get a local fit (ascending): the ``n_all``
+    lowest by the quick clearance ``hq``, and the ``n_bin`` lowest of every
+    ``bin_m`` band across the road (lateral ``v``), and likewise for every
+    further ``(n_bin, bin_m)`` of ``also``."""
     if ck.size <= n_all:
         return ck
     q = np.asarray(hq[ck], float)
-    low = np.argpartition(q, n_all - 1)[:n_all]
-    if n_bin <= 0:
-        return ck[low]
-    vb = np.asarray(v[ck], float) / bin_m
-    if not np.isfinite(vb).all():                # (never for stored points) the sorting way
-        b = np.floor(vb).astype(np.int64)
-        o = np.lexsort((q, b))                   # by band, then lowest first
-        bs = b[o]
-        first = np.r_[0, np.flatnonzero(bs[1:] != bs[:-1]) + 1]
-        rank = np.arange(o.size) - np.repeat(first, np.diff(np.r_[first, o.size]))
-        return ck[np.union1d(low, o[rank < n_bin])]
-    # the n_bin lowest of every band in one pass (a tunnel lane holds
-    # millions of points: sorting them all by band and height took most of
-    # the per-lane search); the same points as that sort, ties to the earlier
-    b = np.floor(vb).astype(np.int64)
     pick = np.zeros(ck.size, np.bool_)
-    pick[low] = True
-    _lowest_per_band(q, b - b.min(), int(b.max() - b.min()) + 1, int(n_bin), pick)
-    return ck[np.flatnonzero(pick)]
+    pick[np.argpartition(q, n_all - 1)[:n_all]] = True
+    for nb, width in ((n_bin, bin_m), *also):
+        if nb <= 0:
+            continue
+        vb = np.asarray(v[ck], float) / width
+        b = np.floor(vb).astype(np.int64)
+        if not np.isfinite(vb).all():            # (never for stored points) the sorting way
+            o = np.lexsort((q, b))               # by band, then lowest first
+            bs = b[o]
+            first = np.r_[0, np.flatnonzero(bs[1:] != bs[:-1]) + 1]
+            rank = np.arange(o.size) - np.repeat(first, np.diff(np.r_[first, o.size]))
+            pick[o[rank < nb]] = True
+            continue
+        # the nb lowest of every band in one pass (a tunnel lane holds
+        # millions of points: sorting them all by band and height took most
+        # of the per-lane search); the same points as that sort, ties to the
+        # earlier
+        _lowest_per_band(q, b - b.min(), int(b.max() - b.min()) + 1, int(nb), pick)
+    return np.unique(ck[np.flatnonzero(pick)])
 
 
 @njit(cache=True)
@@ -223,11 +225,9 @@ class LaneSearch:
             if ck.size == 0:
                 continue
             # candidates: lowest raw clearances (the minimum must be among them)
-            ck = np.union1d(
-                _candidates(ck, ov["hq"], ov["v"], o["n_candidates"], o["n_candidates_bin"],
-                            o["candidate_bin_m"]),
-                _candidates(ck, ov["hq"], ov["v"], o["n_candidates"], o["n_candidates_strip"],
-                            o["candidate_strip_m"]))
+            ck = _candidates(ck, ov["hq"], ov["v"], o["n_candidates"], o["n_candidates_bin"],
+                             o["candidate_bin_m"],
+                             also=((o["n_candidates_strip"], o["candidate_strip_m"]),))
             picks.append((k, role, pk, ck, along))
         # every query into a sensor's neighbour index (its own fits, the
         # detail scanner's look at the profile candidates) lies within a fit
