@@ -727,6 +727,41 @@ def _aborted(rec: dict, cls: str, err: Exception, tmp: Path) -> dict:
     return rec
 
 
+def _sim_stamp(seed: int) -> str:
+    """What a kept random session was made from: the seed's scene document
+    and the simulator's source.  A kept session is reused only when its
+    stamp matches, so a changed generator or simulator re-simulates."""
+    import hashlib
+    import json as _json
+
+    from arcs.sim.generate import random_scene_doc
+
+    h = hashlib.sha256(_json.dumps(random_scene_doc(seed), sort_keys=True, default=str).encode())
+    for f in sorted((Path(__file__).resolve().parents[2] / "arcs" / "sim").glob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _kept(sess: Path, stamp: str) -> bool:
+    """A kept session of this stamp, complete (its truth written last)."""
+    f = sess / ".sim-stamp"
+    return (sess / "truth.json").is_file() and f.is_file() and f.read_text() == stamp
+
+
+def random_session(seed: int, sess: Path, reuse: bool = True) -> bool:
+    """Simulate random seed ``seed`` into ``sess``, or (``reuse``) keep the
+    session already there when its stamp matches.  True when simulated."""
+    stamp = _sim_stamp(seed)
+    if reuse and _kept(sess, stamp):
+        return False
+    from arcs.sim.generate import random_scene
+    from arcs.sim.simulate import simulate
+
+    simulate(None, sess, seed=seed, scene=random_scene(seed), overwrite=True)
+    (sess / ".sim-stamp").write_text(stamp)
+    return True
+
+
 def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
     """Simulate, process and score one random seed (a worker)."""
     import json as _json
@@ -740,10 +775,7 @@ def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
     sess = (Path(keep) / f"random-{seed}") if keep else tmp / "session"
     rec = dict(seed=seed, rows=[], lane_err={}, failures=[], t_sim=None, t_proc=None)
     try:
-        from arcs.sim.generate import random_scene
-        from arcs.sim.simulate import simulate
-
-        simulate(None, sess, seed=seed, scene=random_scene(seed), overwrite=True)
+        random_session(seed, sess, reuse=bool(keep))
     except Exception as err:  # noqa: BLE001 - reported as a class
         return _aborted(rec, "sim error", err, tmp)
     rec["t_sim"] = time.perf_counter() - t0
@@ -934,12 +966,13 @@ def main(argv=None):  # pragma: no cover
     ap.add_argument("--out", help="write the summary table to this file")
     ap.add_argument("--random", type=int, default=None, metavar="N",
                     help="evaluate N random scenes (arcs simulate --random SEED), seeds --first.. or --seeds")
-    ap.add_argument("--seeds", default=None, help="file of seeds (one a line), e.g. "
-                                                  "tests/pipeline/random_seeds.txt; with --random N: its first N")
+    ap.add_argument("--seeds", default=None, nargs="+", help="files of seeds (one a line), e.g. "
+                    "tests/pipeline/random_seeds.txt; with --random N: their first N")
     ap.add_argument("--first", type=int, default=1, help="first seed of --random N without --seeds")
     ap.add_argument("--skip", type=int, default=0, help="with --seeds: leave out the file's first K seeds")
     ap.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    ap.add_argument("--keep", default=None, help="keep the simulated sessions in this folder")
+    ap.add_argument("--keep", default=None, help="keep the simulated sessions in this folder, and "
+                                                 "reuse those made by the same generator and simulator")
     ap.add_argument("--records", default=None,
                     help="append every random session's rows and failures to this JSON-lines file")
     ap.add_argument("--tabulate", nargs="+", default=None, metavar="RECORDS",
@@ -960,7 +993,7 @@ def main(argv=None):  # pragma: no cover
             Path(a.out).write_text(text)
         return
     if a.random is not None or a.seeds:
-        seeds = read_seeds(a.seeds)[a.skip:] if a.seeds else list(range(a.first, a.first + (a.random or 0)))
+        seeds = [x for f in a.seeds for x in read_seeds(f)][a.skip:] if a.seeds else list(range(a.first, a.first + (a.random or 0)))
         if a.random is not None:
             seeds = seeds[:a.random]
         evaluate_random(seeds, workers=a.workers, keep=a.keep, out=a.out, records=a.records)
