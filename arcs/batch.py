@@ -136,7 +136,11 @@ def run_batch(sessions, out, *, scheduler: str | None = None, workers: int = 2,
 _CSV_FIELDS = ["session", "session_dir", "structure", "kind", "name", "start_chainage_m",
                "end_chainage_m", "lane", "clearance_m", "uncertainty_m", "chainage_m",
                "from_start_m", "offset_from_left_border_m", "sensor", "posted_clearance_m",
-               "below_posted", "may_be_lower_by_m"]
+               "below_posted", "may_be_lower_by_m",
+               # appended (readers by position keep working): whether the lane is
+               # trusted and why not, the sensors missing there, the structure's
+               # clearance from its trusted lanes, and whether the session is partial
+               "trusted", "doubt", "without", "measured_clearance_m", "partial"]
 
 
 def write_network_summary(out: Path, results: list[BatchResult]) -> None:
@@ -146,19 +150,31 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
     for r in results:
         info = {"dir": r.out_dir, "session_dir": r.session_dir, "ok": r.ok, "error": r.error,
                 "session": "", "distance_m": None, "structures": 0, "min_clearance_m": None,
-                "below_posted": 0}
+                "below_posted": 0, "untrusted": 0, "unmeasured": 0, "partial": False,
+                "missing_sensors": []}
         res_path = Path(r.out_dir) / "results.json"
         if r.ok and res_path.is_file():
             res = json.loads(res_path.read_text())
             info["session"] = res.get("session", "")
             info["distance_m"] = res.get("distance_m")
             info["structures"] = len(res.get("structures", []))
+            info["partial"] = bool(res.get("partial", False))
+            info["missing_sensors"] = list(res.get("missing_sensors") or [])
             mins = []
             for s in res.get("structures", []):
                 if s.get("below_posted"):
                     info["below_posted"] += 1
+                # a structure's clearance is its trusted lanes' (results.json
+                # measured_clearance_m); an untrusted lane's number is listed
+                # in the CSV with its doubt but is never the network's lowest
+                trusted = [ln["clearance_m"] for ln in s.get("lanes", []) if ln.get("trusted", True)]
+                measured = s.get("measured_clearance_m", min(trusted) if trusted else None)
+                if measured is not None:
+                    mins.append(measured)
+                elif s.get("lanes"):
+                    info["unmeasured"] += 1
                 for lane in s.get("lanes", []):
-                    mins.append(lane["clearance_m"])
+                    info["untrusted"] += not lane.get("trusted", True)
                     rows.append({
                         "session": res.get("session", ""), "session_dir": r.session_dir,
                         "structure": s["id"], "kind": s["kind"], "name": s.get("name", ""),
@@ -172,6 +188,11 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
                         "below_posted": bool(s.get("below_posted", False)),
                         # a thin part like one seen would leave this much less (may_be_lower)
                         "may_be_lower_by_m": (lane.get("may_be_lower") or {}).get("by_m", ""),
+                        "trusted": bool(lane.get("trusted", True)),
+                        "doubt": lane.get("doubt", ""),
+                        "without": ";".join(lane.get("without") or []),
+                        "measured_clearance_m": "" if measured is None else measured,
+                        "partial": info["partial"],
                     })
             info["min_clearance_m"] = min(mins) if mins else None
         sessions.append(info)
@@ -192,10 +213,18 @@ def _index_html(out: Path, sessions: list[dict]) -> str:
                 if report.is_file() else esc(s["session"] or rel))
         if not s["ok"]:
             status = f'<span class="bad">failed: {esc(s["error"])}</span>'
-        elif s["below_posted"]:
-            status = f'<span class="bad">{s["below_posted"]} below posted</span>'
         else:
-            status = "ok"
+            notes = []
+            if s["below_posted"]:
+                notes.append(f'<span class="bad">{s["below_posted"]} below posted</span>')
+            if s["partial"]:
+                miss = ", ".join(s["missing_sensors"]) or "part of a stream"
+                notes.append(f'<span class="bad">PARTIAL: without {esc(miss)}</span>')
+            if s["unmeasured"]:
+                notes.append(f'<span class="bad">{s["unmeasured"]} structure(s) without a trusted lane</span>')
+            if s["untrusted"]:
+                notes.append(f'{s["untrusted"]} lane(s) not trusted')
+            status = "; ".join(notes) or "ok"
         dist = "" if s["distance_m"] is None else f'{s["distance_m"]:.1f}'
         mn = "" if s["min_clearance_m"] is None else f'{s["min_clearance_m"]:.3f}'
         trs.append(f"<tr><td>{link}</td><td>{esc(s['session_dir'])}</td><td class=n>{dist}</td>"
@@ -206,7 +235,7 @@ def _index_html(out: Path, sessions: list[dict]) -> str:
 td,th{{border:1px solid #bbb;padding:4px 8px}}td.n{{text-align:right}}.bad{{color:#b00;font-weight:bold}}</style>
 </head><body><h1>ARCS network summary</h1>
 <p>{len(sessions)} sessions. Every structure and lane: <a href="network_structures.csv">network_structures.csv</a>.</p>
-<table><tr><th>session</th><th>folder</th><th>distance m</th><th>structures</th><th>lowest clearance m</th><th>status</th></tr>
+<table><tr><th>session</th><th>folder</th><th>distance m</th><th>structures</th><th>lowest clearance m (trusted lanes)</th><th>status</th></tr>
 {''.join(trs)}
 </table></body></html>
 """
@@ -219,11 +248,17 @@ td,th{{border:1px solid #bbb;padding:4px 8px}}td.n{{text-align:right}}.bad{{colo
 @click.option("--workers", default=2, show_default=True, help="LocalCluster worker processes.")
 @click.option("--no-pdf", is_flag=True, help="Skip the PDF reports.")
 @click.option("--force", is_flag=True, help="Replace existing per-session results.")
+@click.option("--allow-missing", "allow_missing", multiple=True, metavar="SENSOR",
+              help="As arcs process: this sensor may deliver nothing or part of the drive "
+                   "(results flagged partial). Repeatable.")
+@click.option("--allow-partial", is_flag=True,
+              help="As arcs process: go on when any stream covers materially less of the drive.")
 @click.pass_context
-def batch_cmd(ctx, sessions, out, scheduler, workers, no_pdf, force):
+def batch_cmd(ctx, sessions, out, scheduler, workers, no_pdf, force, allow_missing, allow_partial):
     """Process many SESSIONS on Dask and write a network summary."""
     quiet = (ctx.obj or {}).get("quiet", False)
-    options = {"pdf": not no_pdf, "force": force, "quiet": True}
+    options = {"pdf": not no_pdf, "force": force, "quiet": True,
+               "allow_missing": tuple(allow_missing), "allow_partial": allow_partial}
     results = run_batch(sessions, out, scheduler=scheduler, workers=workers, options=options,
                         progress=not quiet)
     failed = [r for r in results if not r.ok]

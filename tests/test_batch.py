@@ -73,3 +73,71 @@ def test_batch_bad_session_is_one_line_exit_2(tmp_path):
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "nosession" in lines[0] and "Traceback" not in p.stderr
+
+
+def _results(session, lanes, measured, partial=False, missing=()):
+    return {"session": session, "distance_m": 100.0, "partial": partial,
+            "missing_sensors": list(missing),
+            "structures": [{"id": 1, "kind": "bridge", "name": "", "start_chainage_m": 10.0,
+                            "end_chainage_m": 20.0, "measured_clearance_m": measured,
+                            "posted_clearance_m": None, "below_posted": None, "lanes": lanes}]}
+
+
+def _lane(n, c, trusted=True, doubt=None, without=()):
+    ln = {"lane": n, "clearance_m": c, "uncertainty_m": 0.005, "chainage_m": 15.0,
+          "from_start_m": 5.0, "offset_from_left_border_m": 1.0, "sensor": "lms111",
+          "trusted": trusted}
+    if doubt:
+        ln["doubt"] = doubt
+    if without:
+        ln["without"] = list(without)
+    return ln
+
+
+def test_network_summary_lowest_is_from_trusted_lanes(tmp_path):
+    """An untrusted lane's number (a wall inside the 'lane') is listed with
+    its doubt but is never the network's lowest clearance; a partial
+    session and a structure without a trusted lane say so in the index."""
+    from arcs.batch import BatchResult, write_network_summary
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    (a / "results.json").write_text(json.dumps(_results(
+        "s-a", [_lane(1, 5.10), _lane(2, 2.50, False, "something stands beside the road inside it")],
+        5.10)))
+    (b / "results.json").write_text(json.dumps(_results(
+        "s-b", [_lane(1, 4.90, False, "narrower than a lane", without=("lms4000",))], None,
+        partial=True, missing=("lms4000",))))
+    write_network_summary(tmp_path, [BatchResult("in/a", str(a), True), BatchResult("in/b", str(b), True)])
+    rows = list(csv.DictReader((tmp_path / "network_structures.csv").read_text().splitlines()))
+    assert [r["clearance_m"] for r in rows] == ["5.1", "2.5", "4.9"]
+    assert [r["trusted"] for r in rows] == ["True", "False", "False"]
+    assert rows[1]["doubt"].startswith("something stands")
+    assert [r["measured_clearance_m"] for r in rows] == ["5.1", "5.1", ""]
+    assert [r["partial"] for r in rows] == ["False", "False", "True"]
+    assert rows[2]["without"] == "lms4000"
+    index = (tmp_path / "index.html").read_text()
+    assert "<td class=n>5.100</td>" in index and "2.500" not in index
+    assert "PARTIAL: without lms4000" in index
+    assert "1 structure(s) without a trusted lane" in index
+    assert "1 lane(s) not trusted" in index
+
+
+def test_batch_allow_missing_passes_through(sample_session, tmp_path):
+    """A session whose detail scanner delivered nothing: refused (exit 2,
+    one line) without --allow-missing, processed and flagged partial with it."""
+    from tests import damage
+
+    s = damage.make_case(sample_session, tmp_path / "in" / "nodetail", "lms4000-header-only")
+    cmd = [sys.executable, "-m", "arcs.cli", "batch", str(s), "--workers", "1", "--no-pdf"]
+    p = subprocess.run(cmd + ["--out", str(tmp_path / "o1")], capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    p = subprocess.run(cmd + ["--out", str(tmp_path / "o2"), "--allow-missing", "lms4000"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((tmp_path / "o2" / "nodetail" / "results.json").read_text())
+    assert res["partial"] and res["missing_sensors"] == ["lms4000"]
+    rows = list(csv.DictReader((tmp_path / "o2" / "network_structures.csv").read_text().splitlines()))
+    assert rows and all(r["partial"] == "True" and r["without"] == "lms4000" for r in rows)
+    assert "PARTIAL: without lms4000" in (tmp_path / "o2" / "index.html").read_text()
