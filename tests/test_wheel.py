@@ -84,6 +84,10 @@ def test_wheel_installs_and_processes(tmp_path):
     for f in where:
         assert Path(f).resolve().is_relative_to(purelib.resolve()), where
         assert not Path(f).resolve().is_relative_to(ROOT), where
+    # it ships what it claims: inline types (py.typed) and its licence text
+    assert (purelib / "arcs" / "py.typed").is_file()
+    lic = list(purelib.glob("arcs-*.dist-info/licenses/LICENSE"))
+    assert lic and "Apache License" in lic[0].read_text(encoding="utf-8")
     templates = Path(where[1])
     css = (templates / "report.css").read_text(encoding="utf-8")
     js = (templates / "viewer.js").read_text(encoding="utf-8")
