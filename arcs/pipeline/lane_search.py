@@ -202,6 +202,16 @@ def _bin_min(sh, ds, h, ins, lane, ln, s0, width):
     return low
 
 
+# the minimum's refit: the window above the fit (sigma).  Narrower than the
+# fits' own 2.5: a higher face 4 sigma above a narrow low element (an edge
+# beam 5 cm below the deck, seen by one profile scan, the deck in the scans
+# either side) must not come in through its noise tail: at 2.5 sigma 7 % of
+# its points do, the fit rises, more come in, and the refit settles between
+# the two (+5-7 mm); at 2 sigma 2 %.  A single surface's mean is then 0.06
+# sigma low (the upper tail cut), on the safe side.
+_REFIT_K_UP = 2.0
+
+
 class LaneSearch:
     """The per-lane search (part of :class:`arcs.pipeline.clearance.Analyser`).
 
@@ -278,10 +288,10 @@ class LaneSearch:
             if keep.any():
                 j = np.flatnonzero(keep)[np.argmin(clr_all[keep])]
                 if best is None or clr_all[j] < best[1]:
-                    best = (k, clr_all[j], unc_all[j], ck_all[j], gap[j], thin_all[j], a_all[j])
+                    best = (k, clr_all[j], unc_all[j], ck_all[j], gap[j], thin_all[j])
         if best is None:
             return None
-        k, clr, unc, i, gap, thin_best, a_first = best
+        k, clr, unc, i, gap, thin_best = best
         name = self.sensors[k]
         # the winner was picked as the lowest of many fits: its own noise is
         # part of why it won.  Refit there over a wider neighbourhood (more
@@ -289,14 +299,10 @@ class LaneSearch:
         # window so a higher surface nearby still does not count.  Also where
         # its fit had few points (a flat plate's bottom seen by one scan: the
         # lowest of many few-point fits is the most biased), but not at the
-        # bottom of a thin object (the wider window holds its side).
-        # The window stays where the first fit put it (one fit over the points
-        # within it, not re-windowed from the third lowest point): a narrow
-        # low element beside a higher face a few sigma above it (an edge beam
-        # 0.3 m wide, one profile scan on it, the deck 2-5 cm higher in the
-        # scans either side) otherwise lets the face's low noise tail into
-        # the window, the fit rises, more of the face comes in, and the
-        # refit settles between the two surfaces (+5-7 mm at a 5 cm step)
+        # bottom of a thin object (the wider window holds its side).  The
+        # refit starts again from its third lowest point (a first fit that
+        # rose onto a higher face beside a narrow element comes back down)
+        # with a window only _REFIT_K_UP sigma above the fit
         role = self.roles[name]
         pk, tree, _h = fits[k]
         grow = o["refit_grow"]
@@ -304,8 +310,7 @@ class LaneSearch:
         pn = _near(pk, ov, i, rs, rv, self._trees[("along", k)][1])
         a2, se2, nn2, rms2 = _road.local_fit(ov["sh"][i:i + 1], ov["v"][i:i + 1], ov["sh"][pn],
                                              ov["v"][pn], ov["h"][pn], rs, rv, _opt(o, "sigma", role),
-                                             min_n=o["min_fit_pts"], start=np.array([float(a_first)]),
-                                             iters=1)
+                                             min_n=o["min_fit_pts"], k_up=_REFIT_K_UP)
         if nn2[0] < o["sparse_pts"]:
             se2 = np.hypot(se2, np.nan_to_num(rms2))
         if np.isfinite(a2[0]) and not thin_best:
