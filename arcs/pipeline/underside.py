@@ -14,7 +14,11 @@ the scanner ``support_beams`` spacings at its range), and none there at
 its own height (two level beams: a thin sign's edge cut over a few cm),
 nor a scan neighbour removed as a mixed pixel or dazzled return (then it
 stands in front of a depth edge: the one clean beam on a sign's edge),
-is an isolated echo and must be confirmed by its neighbourhood.
+is an isolated echo and must be confirmed by its neighbourhood.  A
+profile fit whose own scan sees a surface significantly lower than its
+neighbourhood along the road (an edge beam seen by one scan, the deck a
+few sigma higher in the scans either side) takes its own scan's fit
+(:meth:`Underside._own_scan_fit`).
 
 Entry point: :meth:`Underside._fit_sensor`.
 """
@@ -39,6 +43,13 @@ def _near(pk, ov, i, rs, rv, along=None):
     m = (np.abs(ov["sh"][pk] - ov["sh"][i]) <= rs * 1.000001) & \
         (np.abs(ov["v"][pk] - ov["v"][i]) <= rv * 1.000001)
     return pk[m]
+
+
+# the own-scan fit (Underside._own_scan_fit): its reach along the road (m,
+# under half a profile scan spacing at road speed) and how many combined
+# sigmas lower it must lie to be taken
+_SCAN_FIT_S = 0.1
+_SCAN_FIT_K = 3.0
 
 
 class Underside:
@@ -125,6 +136,8 @@ class Underside:
         start = np.where(supported, ov["h"][q_idx] + sig, np.nan)
         a, se, nn, rms = _road.local_fit(ov["sh"][q_idx], ov["v"][q_idx], P_s, P_v, P_h, rs, rv, sig,
                                           tree=tree, min_n=1, start=start)
+        if role == "profile" and _SCAN_FIT_S > 0:
+            a, se, nn, rms = self._own_scan_fit(k, pts_idx, q_idx, ov, cached, a, se, nn, rms)
         weak = (nn < o["min_fit_pts"]) & ~supported
         a[weak] = np.nan
         se[weak] = np.nan
@@ -151,6 +164,45 @@ class Underside:
         few = nn < o["sparse_pts"]
         se = np.where(few, np.hypot(se, np.nan_to_num(rms)), se)
         return a, se, nn, rms, tree, thin
+
+    def _own_scan_fit(self, k, pts_idx, q_idx, ov, cached, a, se, nn, rms):
+        """The fits where the query's own scan sees a lower surface than its
+        neighbourhood along the road: (a, se, nn, rms).
+
+        A profile fit reaches ``fit_rad_s`` along the road, two scans either
+        side at road speed.  An element narrower than that (an edge beam
+        0.3 m wide, seen by one scan) with a face a few sigma higher beside
+        it (the deck, in the four scans around) is outnumbered: the higher
+        face's low noise tail enters the fit's window, the fit rises, more
+        comes in, and it settles between the two (+30 mm at a 4.5 cm step).
+        Fitted again from the points within ``_SCAN_FIT_S`` along (its own
+        scan; the window from its third lowest point, not from the query's
+        own height: with a few points that start would keep only the low
+        ones), the element's underside is taken where it lies significantly
+        lower (``_SCAN_FIT_K`` combined sigmas) with enough points
+        (``min_fit_pts``).  A level surface passes that test by its noise
+        rarely (at 2 sigmas often enough that the lane's lowest fit moved
+        to such a place, away from the true minimum)."""
+        o = self.o
+        role = self.roles[self.sensors[k]]
+        rv = _opt(o, "fit_rad_v", role)
+        sig = _opt(o, "sigma", role)
+        P_s, P_v, P_h = cached[0], cached[1], cached[2]
+        key = (k, "own_scan", pts_idx.size, int(pts_idx[0]) if pts_idx.size else -1)
+        tree = self._trees.get(key)
+        if tree is None:
+            tree = self._trees[key] = SweepIndex((P_s / _SCAN_FIT_S, P_v / rv))
+        a1, se1, n1, rms1 = _road.local_fit(ov["sh"][q_idx], ov["v"][q_idx], P_s, P_v, P_h, _SCAN_FIT_S, rv,
+                                            sig, tree=tree, min_n=o["min_fit_pts"])
+        few = n1 < o["sparse_pts"]
+        se1 = np.where(few, np.hypot(se1, np.nan_to_num(rms1)), se1)
+        with np.errstate(invalid="ignore"):
+            low = np.isfinite(a1) & (np.isfinite(a) & (a - a1 > _SCAN_FIT_K * np.hypot(se, se1)))
+        a = np.where(low, a1, a)
+        se = np.where(low, se1, se)
+        nn = np.where(low, n1, nn)
+        rms = np.where(low, rms1, rms)
+        return a, se, nn, rms
 
     def _support_radius(self, k, q_v, q_h):
         """Per query, the 3D radius within which the next beams of its scan

@@ -342,3 +342,32 @@ def test_two_level_beams_are_a_surface_one_echo_is_not(low, edge, is_surface):
         assert np.all(np.abs(a - 5.398) < 0.01), a
     else:
         assert np.all(~np.isfinite(a) | (a > 5.7)), a
+
+
+@pytest.mark.parametrize("tilt, beam_h, tol", [(0.0, 4.55, 0.012), (0.01, 4.52, 0.015)])
+def test_an_edge_beam_seen_by_one_profile_scan_is_not_read_on_the_deck_beside_it(tilt, beam_h, tol):
+    """An edge beam 0.3 m along the road, 4-6 cm (3.5-5 sigma of a profile
+    beam) below the deck, across lane 2 beyond the detail scanner's fan:
+    one profile scan lies on it, the scans either side on the deck.  The
+    lane's minimum is on the beam.  The fits around it reach two scans
+    either side, whose deck points outnumber the beam's: a window wide
+    enough to let their low noise tail in rose with each pass towards the
+    deck (the candidates' fits by up to 3 cm, the minimum's refit over the
+    wider neighbourhood too: +15 to +22 mm).  The reported clearance is the
+    beam's."""
+    errs = []
+    for seed in range(6):
+        sc = Scene(deck=(50.0, 62.0, 4.6), deck_tilt=tilt, beam=(55.0, 55.3, -1.8, -4.0, beam_h),
+                   lane_change=(70, 110, -3.5), length_m=150, seed=seed)
+        with np.errstate(invalid="ignore"):      # the scene's inf * 0 beyond the deck
+            res, truth, _ = _run(sc)
+        got = {ln["lane"]: ln for ln in res.structures[0]["lanes"]}
+        t2 = truth["lanes"][1]
+        assert t2["clearance_m"] < 4.5                  # the truth minimum is on the beam
+        g = got[2]
+        assert g["sensor"] == "lms111"
+        assert abs(g["chainage_m"] - t2["x"]) < 0.5
+        err = g["clearance_m"] - t2["clearance_m"]
+        assert err <= 3 * g["uncertainty_m"] + 0.001, (seed, g, t2)
+        errs.append(err)
+    assert max(np.abs(errs)) <= tol, errs
