@@ -66,6 +66,7 @@ from arcs.pipeline.beside_road import _beside_road
 from arcs.pipeline.blind_road import _blind_edges
 from arcs.pipeline.clearance_options import DEFAULTS
 from arcs.pipeline.details import Analysis, Details, plan, section, write_details
+from arcs.pipeline.lane_count import lane_count_doubt
 from arcs.pipeline.lane_road import LaneRoad
 from arcs.pipeline.lane_search import LaneSearch, _Groups, _in_range
 from arcs.pipeline.overhead import (
@@ -457,6 +458,12 @@ class Analyser(LaneSearch, Underside):
             an.structures.append(entry)
             det["summary"] = entry
             an.details.append(det)
+        # whether the data fix the number of lanes under each structure
+        has_facts = bool(getattr(self.session, "road", None))
+        for st in an.structures:
+            rows = (xs["s"] >= st["start_chainage_m"] - 1.0) & (xs["s"] <= st["end_chainage_m"] + 1.0)
+            st["lane_count_doubt"] = lane_count_doubt(lm, xs["left"], xs["right"], rows, o,
+                                                      self.unseen_sides or (), has_facts)
         self._posted(an.structures)
         # a structure where the road facts in force are contradicted by the
         # data: its lanes are the facts', and the facts may be wrong there

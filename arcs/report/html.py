@@ -481,6 +481,10 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                             f"surveyed and are not reported")
         if s.get("road_facts_doubt"):
             cautions.append(f"{name} (structure {sid}): {s['road_facts_doubt']}")
+        count_doubt = [str(x) for x in (s.get("lane_count_doubt") or [])]
+        if count_doubt:
+            cautions.append(f"{name} (structure {sid}): lane count not fixed: {'; '.join(count_doubt)}. "
+                            "Lanes of the road may be missing from its table or lie elsewhere than shown")
         for ln in lanes:
             if ln.get("trusted") is False:
                 cautions.append(f"{name} (structure {sid}): lane {int(ln['lane'])} is not trusted and is "
@@ -529,7 +533,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
                "posted_m": posted_m,
                "posted_names": [p.name for p in signs],
                "margin": units.delta(min_m - posted_m) if posted_m is not None and min_m is not None else "",
-               "status": status, "coverage": coverage,
+               "status": status, "coverage": coverage, "lane_count_doubt": count_doubt,
                "thin": [f"lane {ln['lane']} ({ln.get('min_scans', 1)} {ln.get('sensor', '')} "
                         f"scan{'s' if int(ln.get('min_scans', 1)) != 1 else ''})"
                         for ln in lanes if ln.get("thin_minimum") is True]}

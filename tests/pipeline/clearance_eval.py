@@ -343,13 +343,16 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
         fs = best[1] if best else None
         if fs:
             matched.add(fs["id"])
+        lcd = fs.get("lane_count_doubt") if fs else None
         for tl in ts["lanes"]:
             sc = tl["scanned"]["overall"]
             row = dict(structure=ts["id"], kind=ts["kind"], lane=tl["lane"],
                        true_scanned=sc["clearance_m"] if sc else None,
                        true_dense=tl["dense"]["clearance_m"], found_kind=fs["kind"] if fs else None,
                        start_err=(fs["start_chainage_m"] - ts["start_chainage_m"]) if fs else None,
-                       end_err=(fs["end_chainage_m"] - ts["end_chainage_m"]) if fs else None)
+                       end_err=(fs["end_chainage_m"] - ts["end_chainage_m"]) if fs else None,
+                       n_found_lanes=len(fs["lanes"]) if fs else None, n_true_lanes=len(ts["lanes"]),
+                       lane_count_doubt=list(lcd) if lcd else None)
             fl = None
             if fs:
                 fl = next((x for x in fs["lanes"] if x["lane"] == tl["lane"]), None)
@@ -386,6 +389,7 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
                 # and whether the lane said it may be lower (thin parts)
                 row["dense_err"] = fl["clearance_m"] - tl["dense"]["clearance_m"]
                 row["flag"] = "lower" if fl.get("may_be_lower") else ("thin" if fl.get("thin_minimum") else "-")
+                row["trusted"] = fl.get("trusted")
                 row["lower_by"] = float((fl.get("may_be_lower") or {}).get("by_m", np.nan))
             rows.append(row)
         if fs:
@@ -607,6 +611,46 @@ FAILURE_CLASSES = {
 }
 
 
+# which statements in the results cover a failure of each class (issue 20):
+# a failure is reported only when the results carry one of them; otherwise
+# it is silent.  A lane's statements: ``untrusted`` (trusted: false, its
+# doubt says why), ``at_search_floor``, ``may_be_lower``, ``thin_minimum``,
+# ``road_seen=X`` (X < 0.5); a structure's: ``lane_count_doubt``.
+# boundary_inferred alone covers nothing (most lanes have it).
+_LANE_SAYS = ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum", "road_seen")
+COVERED_BY = {
+    "crash": None,                 # loud: the pipeline raised
+    "sim error": None,             # not the pipeline's
+    "structure missed": (),
+    "invented structure": (),
+    "wrong kind": (),
+    "wrong lane count": ("lane_count_doubt",),
+    "lane missing": ("lane_count_doubt",),
+    "invented lane": ("lane_count_doubt",),
+    "thin part": ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum"),
+    "lane over a wall": ("untrusted", "at_search_floor"),
+    "wrong place": _LANE_SAYS,
+    "unseen road": ("untrusted", "road_seen"),
+    "error": _LANE_SAYS,
+    "sigma": ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum"),
+}
+
+
+def silent_classes(classes, said) -> list[str]:
+    """The classes of a failure that nothing in ``said`` covers
+    (:data:`COVERED_BY`); ``said`` as :func:`classify` writes it (older
+    records: without ``untrusted`` / ``lane_count_doubt``)."""
+    keys = {str(x).split("=", 1)[0] for x in (said or [])}
+    out = []
+    for c in classes:
+        cov = COVERED_BY.get(c, ())
+        if cov is None:
+            continue
+        if not keys.intersection(cov):
+            out.append(c)
+    return out
+
+
 def _match(found, ts):
     best = None
     for fs in found:
@@ -652,8 +696,11 @@ def classify(truth_meta, results, rows, lane_err):
         extra = srows[0].get("extra_lanes") or []
         if extra:
             s_classes.append("invented lane")
+        s_said = ["lane_count_doubt"] if fs.get("lane_count_doubt") else []
+        s_doubt = "; ".join(fs.get("lane_count_doubt") or [])
         if s_classes:
-            out.append(dict(base, lane=None, cls=s_classes[0], classes=s_classes, said=[],
+            out.append(dict(base, lane=None, cls=s_classes[0], classes=s_classes, said=s_said,
+                            silent=silent_classes(s_classes, s_said), doubt=s_doubt,
                             detail=f"found {fs['kind']} with {n_found} lane(s); true {n_true}"))
         for r in srows:
             tl = next(x for x in ts["lanes"] if x["lane"] == r["lane"])
@@ -661,7 +708,13 @@ def classify(truth_meta, results, rows, lane_err):
                 continue            # nothing of it scanned: unobservable
             fl = next((x for x in fs["lanes"] if x["lane"] == r["lane"]), None)
             said = []
+            doubt = ""
             if fl is not None:
+                if fl.get("trusted") is False:
+                    said.append("untrusted")
+                    doubt = fl.get("doubt") or ""
+                if fl.get("at_search_floor"):
+                    said.append("at_search_floor")
                 if fl.get("may_be_lower"):
                     said.append("may_be_lower")
                 if fl.get("thin_minimum"):
@@ -670,9 +723,13 @@ def classify(truth_meta, results, rows, lane_err):
                     said.append(f"road_seen={fl['road_seen']:.2f}")
                 if fl.get("boundary_inferred"):
                     said.append("boundary_inferred")
-            lb = dict(base, lane=r["lane"], said=said)
+            lb = dict(base, lane=r["lane"], said=said, doubt=doubt)
             if r.get("err") is None:
-                out.append(dict(lb, cls="lane missing", classes=["lane missing"], detail="no clearance"))
+                # a lane of the truth the structure has none for: covered by
+                # the structure's lane_count_doubt
+                out.append(dict(lb, cls="lane missing", classes=["lane missing"], said=s_said,
+                                silent=silent_classes(["lane missing"], s_said), doubt=s_doubt,
+                                detail="no clearance"))
                 continue
             e, unc = r["err"], r["unc"]
             within = abs(e) <= TOL_M or (unc <= TOL_M and abs(e) <= 2 * unc)
@@ -697,7 +754,8 @@ def classify(truth_meta, results, rows, lane_err):
                 cl.append("sigma")
             order = list(FAILURE_CLASSES)
             cl = sorted(set(cl), key=order.index)
-            out.append(dict(lb, cls=cl[0], classes=cl, err_mm=1000 * e, unc_mm=1000 * unc,
+            out.append(dict(lb, cls=cl[0], classes=cl, silent=silent_classes(cl, said),
+                            err_mm=1000 * e, unc_mm=1000 * unc,
                             dense_err_mm=1000 * r.get("dense_err", np.nan),
                             real_err_mm=1000 * r.get("real_err", np.nan),
                             detail=f"err {1000 * e:+.1f} mm, sigma {1000 * unc:.1f} mm, "
@@ -803,26 +861,75 @@ def class_table(recs) -> str:
     cnt = {}
     for rec in recs:
         for f in rec["failures"]:
+            said = f.get("said") or []
+            silent = f["silent"] if "silent" in f else silent_classes(f["classes"], said)
             for c in f["classes"]:
-                d = cnt.setdefault(c, dict(n=0, said=0, bnd=0, seeds=[]))
+                d = cnt.setdefault(c, dict(n=0, said=0, bnd=0, silent=0, seeds=[]))
                 d["n"] += 1
-                said = f.get("said") or []
                 d["said"] += any(s != "boundary_inferred" for s in said)
                 d["bnd"] += "boundary_inferred" in said
+                d["silent"] += c in silent
                 if rec["seed"] not in d["seeds"]:
                     d["seeds"].append(rec["seed"])
-    lines = [f"{'class':20s} {'n':>5s} {'said':>5s} {'bnd':>5s} {'sessions':>8s}  seeds"]
+    lines = [f"{'class':20s} {'n':>5s} {'said':>5s} {'bnd':>5s} {'sessions':>8s} {'silent':>6s}  seeds"]
     for c in FAILURE_CLASSES:
         if c in cnt:
             d = cnt[c]
             sd = " ".join(str(s) for s in sorted(d["seeds"])[:25]) + (" ..." if len(d["seeds"]) > 25 else "")
-            lines.append(f"{c:20s} {d['n']:5d} {d['said']:5d} {d['bnd']:5d} {len(d['seeds']):8d}  {sd}")
+            lines.append(f"{c:20s} {d['n']:5d} {d['said']:5d} {d['bnd']:5d} {len(d['seeds']):8d} "
+                         f"{d['silent']:6d}  {sd}")
     n_ok = sum(1 for r in recs if not r["failures"])
     lines.append(f"sessions without a failure: {n_ok}/{len(recs)}")
+    n_sil = sum(1 for r in recs if any(f["silent"] if "silent" in f else silent_classes(f["classes"], f.get("said"))
+                                       for f in r["failures"]))
+    lines.append(f"sessions without a silent failure: {len(recs) - n_sil}/{len(recs)}")
     lines.append("n: failures of the class (a lane, or a structure for kind/lane count/missed); "
-                 "said: of them, lanes that reported may_be_lower, thin_minimum or road_seen < 0.5; "
-                 "bnd: lanes that reported boundary_inferred; a failure has every class that applies")
+                 "said: of them, those that reported anything but boundary_inferred (trusted false, "
+                 "at_search_floor, may_be_lower, thin_minimum, road_seen < 0.5, the structure's "
+                 "lane_count_doubt); bnd: lanes that reported boundary_inferred; silent: failures no "
+                 "statement of the matching kind covers (COVERED_BY); a failure has every class that applies")
+    fl = flag_counts(recs)
+    if fl:
+        lines.append(fl)
     return "\n".join(lines) + "\n"
+
+
+def flag_counts(recs) -> str:
+    """How often the pipeline's doubts fire where nothing failed: the
+    structures' lane_count_doubt on structures without a lane-count failure
+    (wrong lane count, invented lane, lane missing), the lanes' trusted:
+    false on lanes without a failure.  Empty for records without the flags
+    (older records)."""
+    st_n = st_d = st_d_ok = st_ok = 0
+    ln_n = ln_u = ln_u_ok = ln_ok = 0
+    have = False
+    for rec in recs:
+        failed_st = {f["structure"] for f in rec["failures"]
+                     if {"wrong lane count", "invented lane", "lane missing"} & set(f["classes"])}
+        failed_ln = {(f["structure"], f["lane"]) for f in rec["failures"] if f.get("lane") is not None}
+        seen = set()
+        for r in rec["rows"]:
+            if "lane_count_doubt" not in r:
+                continue
+            have = True
+            if r["structure"] not in seen and r.get("found_kind") is not None:
+                seen.add(r["structure"])
+                ok = r["structure"] not in failed_st
+                st_n += 1
+                st_ok += ok
+                st_d += bool(r["lane_count_doubt"])
+                st_d_ok += ok and bool(r["lane_count_doubt"])
+            if r.get("err") is not None:
+                ok = (r["structure"], r["lane"]) not in failed_ln
+                ln_n += 1
+                ln_ok += ok
+                ln_u += r.get("trusted") is False
+                ln_u_ok += ok and r.get("trusted") is False
+    if not have:
+        return ""
+    return (f"flags: lane_count_doubt on {st_d}/{st_n} found structures, on {st_d_ok}/{st_ok} of those "
+            f"without a lane-count failure; trusted false on {ln_u}/{ln_n} measured lanes, on "
+            f"{ln_u_ok}/{ln_ok} of those without a failure")
 
 
 def read_seeds(path) -> list[int]:
@@ -952,6 +1059,10 @@ def _print_rec(rec, log):  # pragma: no cover
         where = f"structure {f['structure']} {f.get('kind') or ''}".strip() if f["structure"] else "session"
         lane = f" lane {f['lane']}" if f.get("lane") else ""
         said = f" [said: {', '.join(f['said'])}]" if f.get("said") else ""
+        if f.get("doubt"):
+            said += f" [doubt: {f['doubt']}]"
+        if f.get("silent"):
+            said += f" SILENT: {'/'.join(f['silent'])}"
         print(f"FAIL seed {rec['seed']} {where}{lane}: {'/'.join(f['classes'])}: {f['detail']}{said}"
               f"  (replay: arcs simulate --random {rec['seed']} --out DIR)", file=log, flush=True)
 

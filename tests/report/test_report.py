@@ -215,6 +215,33 @@ def test_unseen_road_side_is_a_caution(tmp_path):
         line.replace("&#39;", "'")
 
 
+def test_lane_count_doubt_is_shown_by_the_structure(tmp_path):
+    # results.json lane_count_doubt: the number of lanes is not fixed by the
+    # data; the report says so in the cautions, under the structure's rows
+    # of the lane table and in the structure's section, and not elsewhere
+    out = make_output(tmp_path, with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    why = ("3.4 m of road right of lane 2 lies in no lane: no painted line, road edge or wall ends "
+           "lane 2 there (its right boundary is placed at the lane width)")
+    res["structures"][0]["lane_count_doubt"] = [why]
+    for st in res["structures"][1:]:
+        st["lane_count_doubt"] = None
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    top = _alerts(html)
+    assert f"(structure 1): lane count not fixed: {why}" in top
+    table = html[html.index('id="structure-table"'):]
+    table = table[:table.index("</table>")]
+    assert table.count("Lane count not fixed") == 1
+    assert f'<tr class="doubt"><td colspan="14">Lane count not fixed: {why}.</td></tr>' in table
+    first = html[html.index('id="structure-1"'):]
+    assert "Lane count not fixed</strong>: " + why in first[:first.index("</section>")]
+    if len(res["structures"]) > 1:
+        second = html[html.index(f'id="structure-{res["structures"][1]["id"]}"'):]
+        assert "Lane count not fixed" not in second[:second.index("</section>")]
+
+
 def test_structure_coverage_is_stated(tmp_path):
     # how far apart each scanner's scans were along the structure (field
     # fact: a thin object can fall between two scans)

@@ -1,0 +1,163 @@
+"""Whether the number of lanes under a structure is fixed by the data.
+
+A lane table is only as good as its lane count: two lanes reported under a
+four-lane barrier give a permit office two clearances over the wrong parts
+of the road, each of them plausible.  The lane model's count is fixed where
+both outermost boundaries are ended by something seen (a painted line, the
+scanned road's edge, a wall beside the road) and the lanes between them are
+about a lane wide; it is not where the road goes on beyond a boundary that
+was only placed at the lane width, where a side of the road is never seen,
+where a lane is as wide as two, or where the count changes under the
+structure.  :func:`lane_count_doubt` says which of these hold (one plain
+sentence each), or None.
+
+Entry point: :func:`lane_count_doubt` (the structure's ``lane_count_doubt``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from arcs.pipeline.lane_model import SRC_FACTS, SRC_LINE, SRC_WALL, SRC_WIDTH
+
+__all__ = ["lane_count_doubt", "side_facts"]
+
+
+def _median(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else float("nan")
+
+
+def _mode(x) -> int:
+    x = np.asarray(x, np.int64)
+    if x.size == 0:
+        return 0
+    vals, cnt = np.unique(x, return_counts=True)
+    return int(vals[np.argmax(cnt)])
+
+
+def side_facts(lm, road_left, road_right, rows) -> dict:
+    """What ends the road at either side over the cross-sections ``rows``:
+    per side (``left`` / ``right``) the outermost boundary's source (the
+    most frequent), the metres of road seen beyond it (median; up to the
+    wall beside the road where one stands there) and whether a wall stands
+    there; with ``n_lanes`` (the most frequent count), ``counts`` (the
+    counts seen and their fractions) and ``widths`` (median width per lane)."""
+    B = np.asarray(lm.bounds, float)[rows]
+    src = np.asarray(lm.source)[rows]
+    nb = np.sum(np.isfinite(B), axis=1)
+    ok = nb >= 2
+    out = dict(n_lanes=0, counts={}, widths=[], between_lines=[], left={}, right={})
+    if not ok.any():
+        return out
+    B, src, nb = B[ok], src[ok], nb[ok]
+    rl = np.asarray(road_left, float)[rows][ok]
+    rr = np.asarray(road_right, float)[rows][ok]
+    i = np.arange(B.shape[0])
+    last = nb - 1
+    n_l = nb - 1
+    vals, cnt = np.unique(n_l, return_counts=True)
+    out["counts"] = {int(v): float(c) / n_l.size for v, c in zip(vals, cnt, strict=True)}
+    nl = int(vals[np.argmax(cnt)])
+    out["n_lanes"] = nl
+    same = n_l == nl
+    out["widths"] = [_median(B[same, k] - B[same, k + 1]) for k in range(nl)]
+    out["between_lines"] = [bool(np.mean((src[same, k] == SRC_LINE) & (src[same, k + 1] == SRC_LINE)) >= 0.5)
+                            for k in range(nl)]
+    for side, b, s, road, wall in (
+            ("left", B[:, 0], src[:, 0], rl, _walls(lm, "left", rows, ok)),
+            ("right", B[i, last], src[i, last], rr, _walls(lm, "right", rows, ok))):
+        sign = 1.0 if side == "left" else -1.0
+        walled = np.isfinite(wall)
+        end = np.where(walled, sign * np.fmin(sign * road, sign * wall), road)
+        with np.errstate(invalid="ignore"):
+            beyond = np.maximum(sign * (end - b), 0.0)
+        out[side] = dict(source=_mode(s), beyond_m=_median(beyond),
+                         wall=bool(np.mean(walled) >= 0.5),
+                         wall_m=_median(sign * (wall - b)) if walled.any() else None)
+    return out
+
+
+def _walls(lm, side, rows, ok):
+    """Per cross-section the innermost thing beside the road on ``side``
+    (the nearer of the persistent and the local one; NaN where none)."""
+    a = getattr(lm, f"near_{side}", None)
+    b = getattr(lm, f"obst_{side}", None)
+    n = np.asarray(lm.sh).size
+    a = np.full(n, np.nan) if a is None else np.asarray(a, float)
+    b = np.full(n, np.nan) if b is None else np.asarray(b, float)
+    a, b = a[rows][ok], b[rows][ok]
+    if side == "left":
+        return np.fmin(a, b)
+    return np.fmax(a, b)
+
+
+def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool = False
+                     ) -> list[str] | None:
+    """Why the number of lanes over cross-sections ``rows`` (a structure's)
+    is not fixed by the data, one plain sentence per reason; None when it
+    is.
+
+    ``road_left`` / ``road_right``: per cross-section the lateral extent of
+    the road the profile scanner saw (m, path frame, left +); ``o``: the
+    clearance options (``lane_width_m``, ``lane_delta_m``, ``min_lane_m``,
+    ``open_frac``); ``unseen``: the sides the scanner's mounting never sees;
+    ``facts``: the session's road facts set the lanes (their own doubt is
+    ``road_facts_doubt``).
+
+    Reasons: the road seen beyond an outermost boundary that no painted
+    line, road edge or wall fixes (a boundary at the lane width) is more
+    than ``open_frac`` of a lane wide; a side of the road never seen; a
+    lane wider than two lanes (than one and a half where it is not between
+    two painted lines) or narrower than ``min_lane_m``;
+    the lane count changing over more than a tenth of the structure.
+    """
+    rows = np.asarray(rows)
+    if rows.dtype == bool:
+        rows = np.flatnonzero(rows)
+    if rows.size == 0:
+        return None
+    f = side_facts(lm, road_left, road_right, rows)
+    nl = f["n_lanes"]
+    if nl == 0:
+        return ["no lane boundaries under the structure"]
+    W = float(o["lane_width_m"])
+    frac = float(o.get("open_frac", 0.5))
+    why = []
+    if facts:
+        # the road facts set the lanes; where the data contradict them the
+        # structure's road_facts_doubt says so
+        return None
+    for side in ("left", "right"):
+        sf = f[side]
+        edge = "lane 1" if side == "left" else f"lane {nl}"
+        if side in unseen:
+            why.append(f"the {side} side of the road is never seen by the profile scanner: lanes "
+                       f"{side} of {edge} are not surveyed")
+            continue
+        src = sf["source"]
+        if src in (SRC_LINE, SRC_WALL, SRC_FACTS):
+            continue
+        beyond = sf["beyond_m"]
+        if src == SRC_WIDTH and np.isfinite(beyond) and beyond > frac * W:
+            why.append(f"{beyond:.1f} m of road {side} of {edge} lies in no lane: no painted line, "
+                       f"road edge or wall ends {edge} there (its {side} boundary is placed at the "
+                       "lane width)")
+    dW = float(o["lane_delta_m"])
+    for k, (w, lines) in enumerate(zip(f["widths"], f["between_lines"], strict=True), start=1):
+        if not np.isfinite(w):
+            continue
+        if w > 2 * W + dW or (w > 1.5 * W and not lines):
+            # between two painted lines a lane up to two lanes wide is one
+            # lane without a separator as often as two (its clearance is
+            # the lowest over all of it); wider, or not between lines, it
+            # holds lanes the model did not find
+            why.append(f"lane {k} is {w:.1f} m wide: two lanes or more under one")
+        elif w < float(o["min_lane_m"]):
+            why.append(f"lane {k} is {w:.1f} m wide: narrower than a lane")
+    other = {k: v for k, v in f["counts"].items() if k != nl}
+    if other and sum(other.values()) > 0.1:
+        seen = ", ".join(str(k) for k in sorted(f["counts"]))
+        why.append(f"the lane count changes under the structure ({seen} lanes)")
+    return why or None

@@ -1,0 +1,105 @@
+"""Whether the data fix the number of lanes under a structure
+(:func:`arcs.pipeline.lane_count.lane_count_doubt`, the structure's
+``lane_count_doubt``): the silent wrong-lane-count class of the random
+scenes (two lanes reported under a four-lane barrier, nothing flagged)."""
+
+import numpy as np
+
+from arcs.pipeline.clearance_options import DEFAULTS
+from arcs.pipeline.lane_count import lane_count_doubt
+from arcs.pipeline.lane_model import SRC_EDGE, SRC_LINE, SRC_WALL, SRC_WIDTH, LaneModel
+from tests.pipeline.clearance_eval import Scene, synthetic_survey
+from tests.pipeline.test_lanes_trust import LINES3, _analyse, _wall
+
+OPTS = dict(DEFAULTS)
+
+
+def _model(bounds, sources, n=50):
+    """A lane model of ``n`` cross-sections 0.4 m apart, every one with the
+    boundaries ``bounds`` (left first) of the sources ``sources``."""
+    b = np.tile(np.asarray(bounds, float), (n, 1))
+    lm = LaneModel(np.arange(n) * 0.4, b, b.copy(), b[:, 0].copy(), b[:, -1].copy())
+    lm.source = np.tile(np.asarray(sources, np.int8), (n, 1))
+    return lm
+
+
+def _doubt(lm, left=6.0, right=-6.0, **kw):
+    n = lm.sh.size
+    return lane_count_doubt(lm, np.full(n, left), np.full(n, right), np.arange(n), OPTS, **kw)
+
+
+def test_lanes_between_painted_lines_are_fixed():
+    lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_LINE] * 4)
+    assert _doubt(lm, left=8.0, right=-16.0) is None
+
+
+def test_road_beyond_a_boundary_at_the_lane_width_is_a_doubt():
+    # the right border of lane 2 was placed at the lane width (no line, no
+    # road edge seen there) and the road goes on 3.4 m beyond it
+    lm = _model([5.25, 1.75, -1.75], [SRC_LINE, SRC_LINE, SRC_WIDTH])
+    (why,) = _doubt(lm, left=5.4, right=-5.15)
+    assert why.startswith("3.4 m of road right of lane 2 lies in no lane")
+    # a little road beyond it (a shoulder) is no lane
+    assert _doubt(lm, left=5.4, right=-2.6) is None
+
+
+def test_a_wall_ends_the_road_beyond_a_boundary_at_the_lane_width():
+    lm = _model([5.25, 1.75, -1.75], [SRC_LINE, SRC_LINE, SRC_WIDTH])
+    lm.near_right = np.full(lm.sh.size, -2.3)        # a wall 0.55 m beyond it
+    assert _doubt(lm, left=5.4, right=-9.0) is None
+    lm.near_right[:] = -6.0                         # 4.25 m beyond it: room for a lane
+    (why,) = _doubt(lm, left=5.4, right=-9.0)
+    assert why.startswith("4.2 m of road right of lane 2")
+
+
+def test_a_side_never_seen_is_a_doubt_unless_the_road_facts_set_the_lanes():
+    lm = _model([1.75, -1.75], [SRC_WIDTH, SRC_LINE])
+    (why,) = _doubt(lm, unseen=("left",))
+    assert "left side of the road is never seen" in why and "left of lane 1" in why
+    assert _doubt(lm, unseen=("left",), facts=True) is None
+
+
+def test_a_lane_as_wide_as_several_is_a_doubt():
+    # 7 m between two painted lines: one lane without a separator as often
+    # as two (its clearance is the lowest over all of it): no doubt; wider
+    # than two lanes, or as wide as 1.5 lanes without lines, is one
+    assert _doubt(_model([3.5, -3.5], [SRC_LINE, SRC_LINE])) is None
+    (why,) = _doubt(_model([5.0, -5.0], [SRC_LINE, SRC_LINE]), left=5.2, right=-5.2)
+    assert why == "lane 1 is 10.0 m wide: two lanes or more under one"
+    (why,) = _doubt(_model([2.4, -4.0], [SRC_EDGE, SRC_WALL]), left=2.4, right=-4.0)
+    assert why == "lane 1 is 6.4 m wide: two lanes or more under one"
+
+
+def test_a_lane_count_changing_under_the_structure_is_a_doubt():
+    lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_LINE] * 4)
+    lm.bounds[:20, 3] = np.nan
+    lm.source[:20, 3] = 0
+    why = _doubt(lm, left=5.4, right=-5.4)
+    assert why == ["the lane count changes under the structure (2, 3 lanes)"]
+
+
+def _survey(lines_y, dashed, wall_y=None):
+    sc = Scene(length_m=200, deck=(120.0, 132.0, 4.6), seed=3, lines_y=lines_y, dashed=dashed, y0=-0.5)
+    clouds, traj, _truth = synthetic_survey(sc)
+    if wall_y is not None:
+        _wall(clouds, wall_y, 0.0, 200.0)
+    an, res = _analyse(clouds, traj)
+    (st,) = res.structures
+    return st
+
+
+def test_the_analyser_fixes_three_painted_lanes():
+    st = _survey(LINES3["lines_y"], LINES3["dashed"])
+    assert len(st["lanes"]) == 3
+    assert st["lane_count_doubt"] is None
+
+
+def test_the_analyser_doubts_a_road_going_on_beyond_the_last_line():
+    # no line right of the vehicle's lane: its right border is placed at
+    # the lane width, and the road goes on: a lane may lie there
+    st = _survey((5.25, 1.75), (False, True))
+    (why,) = st["lane_count_doubt"]
+    assert "m of road right of lane 2 lies in no lane" in why
+    # a wall 1 m beyond that border ends the road: the count is fixed
+    st = _survey((5.25, 1.75), (False, True), wall_y=-2.75)
+    assert st["lane_count_doubt"] is None
