@@ -20,7 +20,11 @@ import numpy as np
 
 from arcs.pipeline.lane_model import SRC_FACTS, SRC_LINE, SRC_WALL, SRC_WIDTH
 
-__all__ = ["lane_count_doubt", "side_facts"]
+__all__ = ["lane_count_doubt", "side_facts", "OPEN_FRAC"]
+
+# road seen beyond an unfixed outermost boundary wider than this fraction
+# of a lane: room for a lane the model did not find
+OPEN_FRAC = 0.5
 
 
 def _median(x) -> float:
@@ -101,16 +105,14 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
 
     ``road_left`` / ``road_right``: per cross-section the lateral extent of
     the road the profile scanner saw (m, path frame, left +); ``o``: the
-    clearance options (``lane_width_m``, ``lane_delta_m``, ``min_lane_m``,
-    ``open_frac``); ``unseen``: the sides the scanner's mounting never sees;
-    ``facts``: the session's road facts set the lanes (their own doubt is
+    clearance options (``lane_width_m``, ``min_lane_m``); ``unseen``: the
+    sides the scanner's mounting never sees; ``facts``: the session's road facts set the lanes (their own doubt is
     ``road_facts_doubt``).
 
     Reasons: the road seen beyond an outermost boundary that no painted
     line, road edge or wall fixes (a boundary at the lane width) is more
-    than ``open_frac`` of a lane wide; a side of the road never seen; a
-    lane wider than two lanes (than one and a half where it is not between
-    two painted lines) or narrower than ``min_lane_m``;
+    than ``OPEN_FRAC`` of a lane wide; a side of the road never seen; a
+    lane wider than one and a half lanes or narrower than ``min_lane_m``;
     the lane count changing over more than a tenth of the structure.
     """
     rows = np.asarray(rows)
@@ -123,7 +125,7 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
     if nl == 0:
         return ["no lane boundaries under the structure"]
     W = float(o["lane_width_m"])
-    frac = float(o.get("open_frac", 0.5))
+    frac = OPEN_FRAC
     why = []
     if facts:
         # the road facts set the lanes; where the data contradict them the
@@ -144,16 +146,17 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
             why.append(f"{beyond:.1f} m of road {side} of {edge} lies in no lane: no painted line, "
                        f"road edge or wall ends {edge} there (its {side} boundary is placed at the "
                        "lane width)")
-    dW = float(o["lane_delta_m"])
     for k, (w, lines) in enumerate(zip(f["widths"], f["between_lines"], strict=True), start=1):
         if not np.isfinite(w):
             continue
-        if w > 2 * W + dW or (w > 1.5 * W and not lines):
-            # between two painted lines a lane up to two lanes wide is one
-            # lane without a separator as often as two (its clearance is
-            # the lowest over all of it); wider, or not between lines, it
-            # holds lanes the model did not find
-            why.append(f"lane {k} is {w:.1f} m wide: two lanes or more under one")
+        if w > 1.5 * W:
+            # between two painted lines and no line between them: one wide
+            # lane or two without a separator, the data cannot tell (the
+            # lane's clearance is the lowest over all of it)
+            why.append(f"lane {k} is {w:.1f} m wide between two painted lines with none between them: "
+                       "one wide lane or two" if lines else
+                       f"lane {k} is {w:.1f} m wide and not between two painted lines: two lanes or "
+                       "more under one")
         elif w < float(o["min_lane_m"]):
             why.append(f"lane {k} is {w:.1f} m wide: narrower than a lane")
     other = {k: v for k, v in f["counts"].items() if k != nl}

@@ -45,6 +45,11 @@ def lane_trust(entry, ln, r, lm, o, facts: bool, unseen: tuple) -> None:
     if width > W + dW and "road_edge" not in (sl, sr) and not (sl == sr == "line") and not facts:
         doubts.append(f"{width:.1f} m wide and not between two painted lines: the lane count "
                       "there is not fixed")
+    elif width > 2 * W + dW and not facts:
+        # wider than two lanes even between painted lines: lanes (and what
+        # stands between them) inside it were not found
+        doubts.append(f"{width:.1f} m between its boundaries: wider than two lanes, the lanes in it "
+                      "were not found")
     # something standing on the lane at its minimum (within 1 m along):
     # a wall, kerb, pier, guard rail (or a vehicle)
     sh_r = lm.sh[r]

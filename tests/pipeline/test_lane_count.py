@@ -60,14 +60,15 @@ def test_a_side_never_seen_is_a_doubt_unless_the_road_facts_set_the_lanes():
 
 
 def test_a_lane_as_wide_as_several_is_a_doubt():
-    # 7 m between two painted lines: one lane without a separator as often
-    # as two (its clearance is the lowest over all of it): no doubt; wider
-    # than two lanes, or as wide as 1.5 lanes without lines, is one
-    assert _doubt(_model([3.5, -3.5], [SRC_LINE, SRC_LINE])) is None
-    (why,) = _doubt(_model([5.0, -5.0], [SRC_LINE, SRC_LINE]), left=5.2, right=-5.2)
-    assert why == "lane 1 is 10.0 m wide: two lanes or more under one"
+    # 7 m between two painted lines and none between them: one wide lane
+    # or two without a separator, the data cannot tell
+    assert _doubt(_model([1.75, -1.75], [SRC_LINE, SRC_LINE]), left=2.0, right=-2.0) is None
+    (why,) = _doubt(_model([3.5, -3.5], [SRC_LINE, SRC_LINE]), left=3.7, right=-3.7)
+    assert why == "lane 1 is 7.0 m wide between two painted lines with none between them: one wide lane or two"
     (why,) = _doubt(_model([2.4, -4.0], [SRC_EDGE, SRC_WALL]), left=2.4, right=-4.0)
-    assert why == "lane 1 is 6.4 m wide: two lanes or more under one"
+    assert why == "lane 1 is 6.4 m wide and not between two painted lines: two lanes or more under one"
+    (why,) = _doubt(_model([1.2, -1.0], [SRC_LINE, SRC_LINE]), left=2.0, right=-2.0)
+    assert why == "lane 1 is 2.2 m wide: narrower than a lane"
 
 
 def test_a_lane_count_changing_under_the_structure_is_a_doubt():
@@ -103,3 +104,19 @@ def test_the_analyser_doubts_a_road_going_on_beyond_the_last_line():
     # a wall 1 m beyond that border ends the road: the count is fixed
     st = _survey((5.25, 1.75), (False, True), wall_y=-2.75)
     assert st["lane_count_doubt"] is None
+
+
+def test_a_lane_wider_than_two_between_painted_lines_is_not_trusted():
+    # a lane 10 m wide between two painted lines holds lanes (and what
+    # stands between them) the model did not find: its clearance may read
+    # a wall or another lane (class "lane over a wall"); 7 m is one wide
+    # lane as often as two and stays trusted
+    from arcs.pipeline.lane_trust import lane_trust
+
+    for half, trusted in ((5.0, False), (3.5, True)):
+        lm = _model([half, -half], [SRC_LINE, SRC_LINE])
+        entry = {}
+        lane_trust(entry, 1, 10, lm, OPTS, False, ())
+        assert entry["trusted"] is trusted
+        if not trusted:
+            assert entry["doubt"] == "10.0 m between its boundaries: wider than two lanes, the lanes in it were not found"
