@@ -22,7 +22,8 @@ CSV_FIELDS = ("structure_id", "kind", "start_chainage_m", "end_chainage_m", "lan
               "uncertainty_m", "chainage_m", "from_start_m", "offset_from_left_border_m", "sensor",
               "may_be_lower_by_m",     # extensions: results.json may_be_lower.by_m, the lane's
               "trusted", "doubt",      # trust, and the sensors missing there (lanes[].without;
-              "without")               # docs/CONTRACT-EXTENSIONS.md)
+              "without",               # docs/CONTRACT-EXTENSIONS.md), the structure's
+              "lane_count_doubt")      # lane_count_doubt (its reasons joined by "; ")
 
 
 def _model_keep(chain, spacing):
@@ -121,6 +122,7 @@ def _write_csv_rows(fh, structures) -> None:
             row.update(lane)
             row["may_be_lower_by_m"] = (lane.get("may_be_lower") or {}).get("by_m", "")
             row["without"] = ";".join(lane.get("without") or ())
+            row["lane_count_doubt"] = "; ".join(s.get("lane_count_doubt") or ())
             w.writerow(row)
 
 

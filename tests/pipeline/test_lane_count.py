@@ -120,3 +120,20 @@ def test_a_lane_wider_than_two_between_painted_lines_is_not_trusted():
         assert entry["trusted"] is trusted
         if not trusted:
             assert entry["doubt"] == "10.0 m between its boundaries: wider than two lanes, the lanes in it were not found"
+
+
+def test_clearances_csv_carries_the_lane_count_doubt_last():
+    import csv
+    import io
+
+    from arcs.pipeline.outputs import CSV_FIELDS, _write_csv_rows
+
+    lane = dict(lane=1, clearance_m=4.5, uncertainty_m=0.01, trusted=True)
+    sts = [dict(id=1, kind="bridge", start_chainage_m=1.0, end_chainage_m=2.0, lanes=[lane, dict(lane, lane=2)],
+                lane_count_doubt=["a side never seen", "lane 2 is 7.0 m wide"]),
+           dict(id=2, kind="bridge", start_chainage_m=5.0, end_chainage_m=6.0, lanes=[lane], lane_count_doubt=None)]
+    fh = io.StringIO()
+    _write_csv_rows(fh, sts)
+    rows = list(csv.reader(io.StringIO(fh.getvalue())))
+    assert CSV_FIELDS[-1] == "lane_count_doubt" and rows[0][-1] == "lane_count_doubt"
+    assert [r[-1] for r in rows[1:]] == ["a side never seen; lane 2 is 7.0 m wide"] * 2 + [""]
