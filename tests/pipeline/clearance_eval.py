@@ -558,10 +558,11 @@ def evaluate_sessions(paths, summary=False, out=None):  # pragma: no cover - nee
     """Run the Analyser on simulated sessions and print the error table
     (per session; with ``summary`` also the table per scene, written to
     ``out`` when given)."""
+    import json as _json
     import tempfile
 
-    evals = []
-    for p in paths:
+    evals, recs = [], []
+    for k, p in enumerate(paths):
         with tempfile.TemporaryDirectory() as tmp:
             res, an, analysis = run_session(p, Path(tmp) / "out")
             rows, lane_err = compare(p, res, analysis)
@@ -570,8 +571,16 @@ def evaluate_sessions(paths, summary=False, out=None):  # pragma: no cover - nee
             print(f"== {p}")
             print_table(rows, lane_err)
             evals.append((scene_of(p), rows, lane_err))
+            meta = _json.loads((Path(p) / "truth.json").read_text())
+            recs.append(dict(seed=k, rows=rows, failures=classify(meta, res, rows, lane_err)))
+            for f in recs[-1]["failures"]:
+                print(f"FAIL {p}: structure {f['structure']} lane {f.get('lane')}: {'/'.join(f['classes'])}"
+                      f"{' [said: ' + ', '.join(f['said']) + ']' if f.get('said') else ''}"
+                      f"{' SILENT: ' + '/'.join(f['silent']) if f.get('silent') else ''}")
     if summary:
-        text = summarize(evals)
+        # the failure classes, their silent count and the flags' false
+        # alarms (class_table: the seeds column holds the sessions' order)
+        text = summarize(evals) + "\n" + class_table(recs)
         print(text)
         if out:
             Path(out).parent.mkdir(parents=True, exist_ok=True)
