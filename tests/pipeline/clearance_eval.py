@@ -624,7 +624,9 @@ FAILURE_CLASSES = {
 # a failure is reported only when the results carry one of them; otherwise
 # it is silent.  A lane's statements: ``untrusted`` (trusted: false, its
 # doubt says why), ``at_search_floor``, ``may_be_lower``, ``thin_minimum``,
-# ``road_seen=X`` (X < 0.5); a structure's: ``lane_count_doubt``.
+# ``road_seen=X`` (X < 0.5); a structure's: ``lane_count_doubt`` (on the
+# structure's failures and its lanes': the lanes may lie elsewhere than
+# shown, which covers a lane's minimum outside the true lane, not its value).
 # boundary_inferred alone covers nothing (most lanes have it).
 _LANE_SAYS = ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum", "road_seen")
 COVERED_BY = {
@@ -637,8 +639,10 @@ COVERED_BY = {
     "lane missing": ("lane_count_doubt",),
     "invented lane": ("lane_count_doubt",),
     "thin part": ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum"),
-    "lane over a wall": ("untrusted", "at_search_floor"),
-    "wrong place": _LANE_SAYS,
+    # a minimum outside the true lane: the lane not trusted, or the
+    # structure saying its lanes may lie elsewhere than shown
+    "lane over a wall": ("untrusted", "at_search_floor", "lane_count_doubt"),
+    "wrong place": _LANE_SAYS + ("lane_count_doubt",),
     "unseen road": ("untrusted", "road_seen"),
     "error": _LANE_SAYS,
     "sigma": ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum"),
@@ -674,9 +678,11 @@ def classify(truth_meta, results, rows, lane_err):
     """Failures of one session: [{structure, kind, lane, cls, classes, said, err_mm, ...}].
 
     ``cls`` the first class that applies (order of :data:`FAILURE_CLASSES`),
-    ``classes`` all that apply; ``said`` what the lane itself reported that
-    tells of the trouble (may_be_lower, thin_minimum, road not seen,
-    boundary inferred): a failure the pipeline reported honestly."""
+    ``classes`` all that apply; ``said`` what the results say that tells
+    of the trouble (the lane's untrusted, at_search_floor, may_be_lower,
+    thin_minimum, road not seen, boundary inferred; the structure's
+    lane_count_doubt), ``doubt`` the lane's (or the structure's) words;
+    ``silent`` the classes no statement covers (:func:`silent_classes`)."""
     out = []
     found = results.get("structures", [])
     tstr = {s["id"]: s for s in truth_meta["structures"]}
@@ -732,6 +738,7 @@ def classify(truth_meta, results, rows, lane_err):
                     said.append(f"road_seen={fl['road_seen']:.2f}")
                 if fl.get("boundary_inferred"):
                     said.append("boundary_inferred")
+            said += s_said
             lb = dict(base, lane=r["lane"], said=said, doubt=doubt)
             if r.get("err") is None:
                 # a lane of the truth the structure has none for: covered by
