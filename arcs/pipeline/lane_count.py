@@ -20,11 +20,7 @@ import numpy as np
 
 from arcs.pipeline.lane_model import SRC_FACTS, SRC_LINE, SRC_WALL, SRC_WIDTH
 
-__all__ = ["lane_count_doubt", "side_facts", "OPEN_FRAC"]
-
-# road seen beyond an unfixed outermost boundary wider than this fraction
-# of a lane: room for a lane the model did not find
-OPEN_FRAC = 0.5
+__all__ = ["lane_count_doubt", "side_facts"]
 
 
 def _median(x) -> float:
@@ -110,10 +106,16 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
     ``road_facts_doubt``).
 
     Reasons: the road seen beyond an outermost boundary that no painted
-    line, road edge or wall fixes (a boundary at the lane width) is more
-    than ``OPEN_FRAC`` of a lane wide; a side of the road never seen; a
-    lane wider than one and a half lanes or narrower than ``min_lane_m``;
-    the lane count changing over more than a tenth of the structure.
+    line, road edge or wall fixes (a boundary at the lane width) is wider
+    than ``min_lane_m`` (room for a lane); a side of the road never seen; a
+    lane wider than two lanes (``2 lane_width_m + lane_delta_m``) between
+    two painted lines, or than one and a half lanes where it is not
+    between two, or narrower than ``min_lane_m``; the lane count changing
+    over more than a tenth of the structure.  A lane up to two lanes wide
+    between two painted lines is one lane without a separator as often as
+    two (both simulators, and the roads they model, draw such a road as
+    one lane); its clearance is the lowest over all of it, so no lane of
+    the road lies outside it.
     """
     rows = np.asarray(rows)
     if rows.dtype == bool:
@@ -125,7 +127,8 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
     if nl == 0:
         return ["no lane boundaries under the structure"]
     W = float(o["lane_width_m"])
-    frac = OPEN_FRAC
+    room = float(o["min_lane_m"])          # road enough for a lane (the lane model's own)
+    dW = float(o["lane_delta_m"])
     why = []
     if facts:
         # the road facts set the lanes; where the data contradict them the
@@ -142,20 +145,18 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
         if src in (SRC_LINE, SRC_WALL, SRC_FACTS):
             continue
         beyond = sf["beyond_m"]
-        if src == SRC_WIDTH and np.isfinite(beyond) and beyond > frac * W:
+        if src == SRC_WIDTH and np.isfinite(beyond) and beyond > room:
             why.append(f"{beyond:.1f} m of road {side} of {edge} lies in no lane: no painted line, "
                        f"road edge or wall ends {edge} there (its {side} boundary is placed at the "
                        "lane width)")
     for k, (w, lines) in enumerate(zip(f["widths"], f["between_lines"], strict=True), start=1):
         if not np.isfinite(w):
             continue
-        if w > 1.5 * W:
-            # between two painted lines and no line between them: one wide
-            # lane or two without a separator, the data cannot tell (the
-            # lane's clearance is the lowest over all of it)
-            why.append(f"lane {k} is {w:.1f} m wide between two painted lines with none between them: "
-                       "one wide lane or two" if lines else
-                       f"lane {k} is {w:.1f} m wide and not between two painted lines: two lanes or "
+        if lines and w > 2 * W + dW:
+            why.append(f"lane {k} is {w:.1f} m wide between two painted lines: more than two lanes "
+                       "under one")
+        elif not lines and w > 1.5 * W:
+            why.append(f"lane {k} is {w:.1f} m wide and not between two painted lines: two lanes or "
                        "more under one")
         elif w < float(o["min_lane_m"]):
             why.append(f"lane {k} is {w:.1f} m wide: narrower than a lane")

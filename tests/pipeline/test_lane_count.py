@@ -39,8 +39,8 @@ def test_road_beyond_a_boundary_at_the_lane_width_is_a_doubt():
     lm = _model([5.25, 1.75, -1.75], [SRC_LINE, SRC_LINE, SRC_WIDTH])
     (why,) = _doubt(lm, left=5.4, right=-5.15)
     assert why.startswith("3.4 m of road right of lane 2 lies in no lane")
-    # a little road beyond it (a shoulder) is no lane
-    assert _doubt(lm, left=5.4, right=-2.6) is None
+    # less road beyond it than a lane needs (min_lane_m: a shoulder) is no lane
+    assert _doubt(lm, left=5.4, right=-4.0) is None
 
 
 def test_a_wall_ends_the_road_beyond_a_boundary_at_the_lane_width():
@@ -61,10 +61,12 @@ def test_a_side_never_seen_is_a_doubt_unless_the_road_facts_set_the_lanes():
 
 def test_a_lane_as_wide_as_several_is_a_doubt():
     # 7 m between two painted lines and none between them: one wide lane
-    # or two without a separator, the data cannot tell
-    assert _doubt(_model([1.75, -1.75], [SRC_LINE, SRC_LINE]), left=2.0, right=-2.0) is None
-    (why,) = _doubt(_model([3.5, -3.5], [SRC_LINE, SRC_LINE]), left=3.7, right=-3.7)
-    assert why == "lane 1 is 7.0 m wide between two painted lines with none between them: one wide lane or two"
+    # without a separator (both simulators draw it so), its clearance the
+    # lowest over all of it: no doubt; 10 m between them is; 6.4 m not
+    # between two lines is
+    assert _doubt(_model([3.5, -3.5], [SRC_LINE, SRC_LINE]), left=3.7, right=-3.7) is None
+    (why,) = _doubt(_model([5.0, -5.0], [SRC_LINE, SRC_LINE]), left=5.2, right=-5.2)
+    assert why == "lane 1 is 10.0 m wide between two painted lines: more than two lanes under one"
     (why,) = _doubt(_model([2.4, -4.0], [SRC_EDGE, SRC_WALL]), left=2.4, right=-4.0)
     assert why == "lane 1 is 6.4 m wide and not between two painted lines: two lanes or more under one"
     (why,) = _doubt(_model([1.2, -1.0], [SRC_LINE, SRC_LINE]), left=2.0, right=-2.0)
