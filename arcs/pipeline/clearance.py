@@ -29,7 +29,9 @@ at the end
     road are trusted (:mod:`~arcs.pipeline.lane_trust`);
   - per structure, the thin-part checks (:mod:`~arcs.pipeline.thin_parts`),
     the search floor, the drawing data (:mod:`~arcs.pipeline.details`);
-  - over all, the posted clearances (:mod:`~arcs.pipeline.posted`).
+  - over all, whether the data fix each structure's number of lanes
+    (:mod:`~arcs.pipeline.lane_count`), the posted clearances
+    (:mod:`~arcs.pipeline.posted`).
 
 The thin-part checks, the lane's trust, the cross-check, the drawing data
 and the posted clearances are functions of the data they are handed, the
