@@ -156,8 +156,8 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
             why.append(f"lane {k} is {w:.1f} m wide between two painted lines: more than two lanes "
                        "under one")
         elif not lines and w > 1.5 * W:
-            why.append(f"lane {k} is {w:.1f} m wide and not between two painted lines: two lanes or "
-                       "more under one")
+            why.append(f"lane {k} is {w:.1f} m wide and not between two painted lines: it may hold "
+                       "two lanes, or a lane and the road beside it")
         elif w < float(o["min_lane_m"]):
             why.append(f"lane {k} is {w:.1f} m wide: narrower than a lane")
     other = {k: v for k, v in f["counts"].items() if k != nl}

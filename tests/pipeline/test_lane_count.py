@@ -68,7 +68,8 @@ def test_a_lane_as_wide_as_several_is_a_doubt():
     (why,) = _doubt(_model([5.0, -5.0], [SRC_LINE, SRC_LINE]), left=5.2, right=-5.2)
     assert why == "lane 1 is 10.0 m wide between two painted lines: more than two lanes under one"
     (why,) = _doubt(_model([2.4, -4.0], [SRC_EDGE, SRC_WALL]), left=2.4, right=-4.0)
-    assert why == "lane 1 is 6.4 m wide and not between two painted lines: two lanes or more under one"
+    assert why == ("lane 1 is 6.4 m wide and not between two painted lines: it may hold two lanes, or a "
+                   "lane and the road beside it")
     (why,) = _doubt(_model([1.2, -1.0], [SRC_LINE, SRC_LINE]), left=2.0, right=-2.0)
     assert why == "lane 1 is 2.2 m wide: narrower than a lane"
 
