@@ -140,7 +140,8 @@ _CSV_FIELDS = ["session", "session_dir", "structure", "kind", "name", "start_cha
                # appended (readers by position keep working): whether the lane is
                # trusted and why not, the sensors missing there, the structure's
                # clearance from its trusted lanes, and whether the session is partial
-               "trusted", "doubt", "without", "measured_clearance_m", "partial"]
+               "trusted", "doubt", "without", "measured_clearance_m", "partial",
+               "lane_count_doubt"]
 
 
 def write_network_summary(out: Path, results: list[BatchResult]) -> None:
@@ -150,7 +151,8 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
     for r in results:
         info = {"dir": r.out_dir, "session_dir": r.session_dir, "ok": r.ok, "error": r.error,
                 "session": "", "distance_m": None, "structures": 0, "min_clearance_m": None,
-                "below_posted": 0, "untrusted": 0, "unmeasured": 0, "partial": False,
+                "below_posted": 0, "untrusted": 0, "unmeasured": 0, "lane_count_doubt": 0,
+                "partial": False,
                 "missing_sensors": []}
         res_path = Path(r.out_dir) / "results.json"
         if r.ok and res_path.is_file():
@@ -164,6 +166,7 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
             for s in res.get("structures", []):
                 if s.get("below_posted"):
                     info["below_posted"] += 1
+                info["lane_count_doubt"] += bool(s.get("lane_count_doubt"))
                 # a structure's clearance is its trusted lanes' (results.json
                 # measured_clearance_m); an untrusted lane's number is listed
                 # in the CSV with its doubt but is never the network's lowest
@@ -193,6 +196,7 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
                         "without": ";".join(lane.get("without") or []),
                         "measured_clearance_m": "" if measured is None else measured,
                         "partial": info["partial"],
+                        "lane_count_doubt": "; ".join(s.get("lane_count_doubt") or []),
                     })
             info["min_clearance_m"] = min(mins) if mins else None
         sessions.append(info)
@@ -224,6 +228,8 @@ def _index_html(out: Path, sessions: list[dict]) -> str:
                 notes.append(f'<span class="bad">{s["unmeasured"]} structure(s) without a trusted lane</span>')
             if s["untrusted"]:
                 notes.append(f'{s["untrusted"]} lane(s) not trusted')
+            if s["lane_count_doubt"]:
+                notes.append(f'lane count not fixed under {s["lane_count_doubt"]} structure(s)')
             status = "; ".join(notes) or "ok"
         dist = "" if s["distance_m"] is None else f'{s["distance_m"]:.1f}'
         mn = "" if s["min_clearance_m"] is None else f'{s["min_clearance_m"]:.3f}'

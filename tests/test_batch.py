@@ -106,9 +106,10 @@ def test_network_summary_lowest_is_from_trusted_lanes(tmp_path):
     (a / "results.json").write_text(json.dumps(_results(
         "s-a", [_lane(1, 5.10), _lane(2, 2.50, False, "something stands beside the road inside it")],
         5.10)))
-    (b / "results.json").write_text(json.dumps(_results(
-        "s-b", [_lane(1, 4.90, False, "narrower than a lane", without=("lms4000",))], None,
-        partial=True, missing=("lms4000",))))
+    rb = _results("s-b", [_lane(1, 4.90, False, "narrower than a lane", without=("lms4000",))], None,
+                  partial=True, missing=("lms4000",))
+    rb["structures"][0]["lane_count_doubt"] = ["3.4 m of road right of lane 1 lies in no lane", "x"]
+    (b / "results.json").write_text(json.dumps(rb))
     write_network_summary(tmp_path, [BatchResult("in/a", str(a), True), BatchResult("in/b", str(b), True)])
     rows = list(csv.DictReader((tmp_path / "network_structures.csv").read_text().splitlines()))
     assert [r["clearance_m"] for r in rows] == ["5.1", "2.5", "4.9"]
@@ -117,11 +118,13 @@ def test_network_summary_lowest_is_from_trusted_lanes(tmp_path):
     assert [r["measured_clearance_m"] for r in rows] == ["5.1", "5.1", ""]
     assert [r["partial"] for r in rows] == ["False", "False", "True"]
     assert rows[2]["without"] == "lms4000"
+    assert [r["lane_count_doubt"] for r in rows] == ["", "", "3.4 m of road right of lane 1 lies in no lane; x"]
     index = (tmp_path / "index.html").read_text()
     assert "<td class=n>5.100</td>" in index and "2.500" not in index
     assert "PARTIAL: without lms4000" in index
     assert "1 structure(s) without a trusted lane" in index
     assert "1 lane(s) not trusted" in index
+    assert "lane count not fixed under 1 structure(s)" in index
 
 
 def test_batch_allow_missing_passes_through(sample_session, tmp_path):
