@@ -37,13 +37,15 @@ def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: flo
     the vehicle would come back displaced).  Reweighted (Huber, then Tukey)
     so that a wrong association does not pull it.
 
-    The system is eliminated onto the segments' offsets: ``d`` given ``c``
-    is a banded solve; the Schur complement on ``c`` is one dense
-    (segments x segments) matrix.
+    The normal equations in ``(d, c)`` are sparse: ``d`` is banded (the
+    prior couples a knot to two on each side) and a segment's ``c_j``
+    couples only to the knots its hits fall on, one stretch of the drive.
+    They are solved as one sparse system (:func:`_joint_solve`), with the
+    unknowns in chainage order and each ``c_j`` right after its last knot:
+    the factor then holds, per knot, the band and the segments in view
+    there, so its size and the work grow with the drive's length, not with
+    its square.
     """
-    from scipy.linalg import cho_solve_banded, cholesky_banded
-    from scipy.sparse import csc_matrix
-
     if not segs:
         return d0
     hk = np.concatenate([h for *_, h in segs])
@@ -59,36 +61,13 @@ def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: flo
     kh, wh = kx[xi], wx[xi]
     s_knot = s[0] + knot_m * np.arange(n_k)
     d0k = np.interp(s_knot, s, d0)
-    # the prior's banded part: second differences, and the pull to d0
-    lam = 1.0 / (sigma_acc * knot_m ** 2) ** 2
-    eps = 1.0 / 10.0 ** 2
-    prior = np.zeros((3, n_k))
-    if n_k >= 3:
-        r = np.arange(1, n_k - 1)
-        for a, ca in ((-1, 1.0), (0, -2.0), (1, 1.0)):
-            for b, cb in ((-1, 1.0), (0, -2.0), (1, 1.0)):
-                if a - b in (0, 1, 2):
-                    np.add.at(prior[a - b], r + b, lam * ca * cb)
-    prior[0] += eps
+    prior = _prior_bands(n_k, 1.0 / (sigma_acc * knot_m ** 2) ** 2, _EPS)
+    order = _chainage_order(kh, gid, n_k, J)
     ww = np.full(v.size, 1.0 / sigma_v_m ** 2)
     c_pri = np.asarray(group_median(v + d0[xi], gid)[1])   # a weak prior on each line's offset
     for it in range(iters):
-        ab = prior.copy()
-        ab[0] += np.bincount(kh, ww * (1 - wh) ** 2, n_k) + np.bincount(kh + 1, ww * wh ** 2, n_k)
-        ab[1] += np.bincount(kh, ww * wh * (1 - wh), n_k)
-        rhs = eps * d0k - np.bincount(kh, ww * (1 - wh) * v, n_k) - np.bincount(kh + 1, ww * wh * v, n_k)
-        B = csc_matrix((np.r_[ww * (1 - wh), ww * wh], (np.r_[kh, kh + 1], np.r_[gid, gid])),
-                       shape=(n_k, J))
-        C = np.bincount(gid, ww, J) + eps
-        b_c = np.bincount(gid, ww * v, J) + eps * c_pri
-        fac = cholesky_banded(ab, lower=True)
-        S = np.diag(C)
-        for j0 in range(0, J, 64):
-            Bj = B[:, j0:j0 + 64].toarray()
-            S[:, j0:j0 + 64] -= B.T @ cho_solve_banded((fac, True), Bj)
-        y = cho_solve_banded((fac, True), rhs)
-        c = np.linalg.solve(S, b_c + B.T @ y)
-        dk = cho_solve_banded((fac, True), rhs + B @ c)
+        ab, rhs, b_val, C, b_c = _normal_parts(prior, kh, wh, gid, ww, v, d0k, c_pri, n_k, J)
+        dk, c = _joint_solve(ab, rhs, kh, gid, b_val, C, b_c, order)
         d_h = (1 - wh) * dk[kh] + wh * dk[kh + 1]
         res = v - c[gid] + d_h
         scale = max(1.4826 * float(np.median(np.abs(res))), 0.25 * sigma_v_m)
@@ -99,3 +78,89 @@ def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: flo
             rw = np.clip(1.0 - (a / 4.685) ** 2, 0.0, None) ** 2
         ww = rw / sigma_v_m ** 2
     return (1 - wx) * dk[kx] + wx * dk[kx + 1]
+
+
+# the pull of ``d`` towards the tracker's ``d0`` and of ``c`` towards each
+# line's median offset (10 m standard deviation: it only fixes the common
+# constant of ``c`` and ``d``)
+_EPS = 1.0 / 10.0 ** 2
+
+
+def _prior_bands(n_k, lam, eps):
+    """The prior on the knots' ``d`` in lower banded form (3, n_k): ``lam``
+    times the squared second differences, plus ``eps`` on the diagonal."""
+    prior = np.zeros((3, n_k))
+    if n_k >= 3:
+        r = np.arange(1, n_k - 1)
+        for a, ca in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+            for b, cb in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+                if a - b in (0, 1, 2):
+                    np.add.at(prior[a - b], r + b, lam * ca * cb)
+    prior[0] += eps
+    return prior
+
+
+def _normal_parts(prior, kh, wh, gid, ww, v, d0k, c_pri, n_k, J):
+    """The weighted normal equations' blocks: ``A d - B c = rhs`` and
+    ``C c - B^T d = b_c``, with ``A`` banded (``ab``, lower form), ``B``'s
+    values ``b_val`` at rows ``(kh, kh + 1)``, columns ``(gid, gid)`` and
+    ``C`` diagonal."""
+    ab = prior.copy()
+    ab[0] += np.bincount(kh, ww * (1 - wh) ** 2, n_k) + np.bincount(kh + 1, ww * wh ** 2, n_k)
+    ab[1] += np.bincount(kh, ww * wh * (1 - wh), n_k)
+    rhs = _EPS * d0k - np.bincount(kh, ww * (1 - wh) * v, n_k) - np.bincount(kh + 1, ww * wh * v, n_k)
+    b_val = np.r_[ww * (1 - wh), ww * wh]
+    C = np.bincount(gid, ww, J) + _EPS
+    b_c = np.bincount(gid, ww * v, J) + _EPS * c_pri
+    return ab, rhs, b_val, C, b_c
+
+
+def _chainage_order(kh, gid, n_k, J):
+    """Position of every unknown (``n_k`` knots, then ``J`` segments) in
+    chainage order, each segment's ``c_j`` right after the last knot its
+    hits fall on: eliminating the knots in turn then fills, per knot, only
+    the segments in view there (no segment's column fills before its first
+    knot)."""
+    last = np.full(J, -1, np.int64)
+    np.maximum.at(last, gid, kh + 1)
+    key = np.r_[2 * np.arange(n_k), 2 * last + 1]
+    perm = np.argsort(key, kind="stable")         # perm[p] = unknown at position p
+    pos = np.empty_like(perm)
+    pos[perm] = np.arange(perm.size)
+    return pos
+
+
+def _joint_matrix(ab, kh, gid, b_val, C, order):
+    """The joint normal matrix of ``(d, c)`` (symmetric, positive definite),
+    rows and columns at positions ``order``, as CSC."""
+    from scipy.sparse import csc_matrix
+
+    n_k, J = ab.shape[1], C.size
+    k = np.arange(n_k)
+    rk = np.r_[k, k[:-1], k[:-2]]
+    ck = np.r_[k, k[1:], k[2:]]
+    vk = np.r_[ab[0], ab[1, :-1], ab[2, :-2]]
+    rb = np.r_[kh, kh + 1]
+    cb = n_k + np.r_[gid, gid]
+    rows = order[np.r_[rk, ck[n_k:], rb, cb, n_k + np.arange(J)]]
+    cols = order[np.r_[ck, rk[n_k:], cb, rb, n_k + np.arange(J)]]
+    vals = np.r_[vk, vk[n_k:], -b_val, -b_val, C]
+    return csc_matrix((vals, (rows, cols)), shape=(n_k + J, n_k + J))
+
+
+def _joint_solve(ab, rhs, kh, gid, b_val, C, b_c, order):
+    """Solve ``[[A, -B], [-B^T, C]] (d, c) = (rhs, b_c)`` by one sparse
+    factorisation in the chainage order (no pivoting away from the
+    diagonal: the matrix is symmetric positive definite)."""
+    n_k = ab.shape[1]
+    lu = _factor(_joint_matrix(ab, kh, gid, b_val, C, order))
+    x = lu.solve(np.r_[rhs, b_c][np.argsort(order)])[order]
+    return x[:n_k], x[n_k:]
+
+
+def _factor(M):
+    """Sparse LU of the joint matrix in the order it is given (no fill-
+    reducing column permutation, diagonal pivots)."""
+    from scipy.sparse.linalg import splu
+
+    return splu(M, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
