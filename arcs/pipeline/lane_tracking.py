@@ -150,21 +150,66 @@ def _track(sc_s, sc_vis_lo, sc_vis_hi, sc_blind_lo, sc_blind_hi, c_scan, c_v,
 
 
 @njit(cache=True)
-def _back_start(sc_s, vis, a, die_m):
+def _back_start(sc_s, vis, a, die_m, lo=0, i0=-1, seen_vis=0.0):
     """Earliest cross-section a line first hit at ``a`` persists back to:
     walking back, invisible stretches confirm it, a visible stretch longer
-    than ``die_m`` without a hit ends it."""
-    i0 = a
-    seen_vis = 0.0
-    for i in range(a - 1, -1, -1):
-        if vis[i]:
+    than ``die_m`` without a hit ends it.
+
+    ``vis`` may be a block of the drive's cross-sections starting at ``lo``
+    (the walk then covers ``a - 1`` down to ``lo``), continued from an
+    earlier block's ``(i0, seen_vis)``: returns (i0, seen_vis, ended)."""
+    if i0 < 0:
+        i0 = a
+    for i in range(a - 1, lo - 1, -1):
+        if vis[i - lo]:
             seen_vis += sc_s[i + 1] - sc_s[i]
             if seen_vis > die_m:
-                break
+                return i0, seen_vis, True
         else:
             seen_vis = 0.0
             i0 = i
-    return i0
+    return i0, seen_vis, False
+
+
+def _drawn_window(sc_sh, s_mono, s_hit, oc, d, vlo, vhi, blind_lo, blind_hi, a, b, lo_s, hi_s,
+                  ext_m, die_m, block=4096):
+    """A segment's line drawn over the drive: (w0, vp) with ``vp`` its
+    path-frame offset over the cross-sections ``w0 .. w0 + vp.size`` it is
+    drawn on or near (``lo_s .. hi_s`` of chainage, widened back to where it
+    persists before its first hit, :func:`_back_start`), and
+    ``vis``-tested blocks computed only as far back as that walk goes.
+
+    The road-fixed offset between the hits is ``np.interp`` of the hits'
+    running median; with the hits' chainages strictly increasing every
+    element of it depends only on its own chainage, so a window of it is
+    the whole drive's over that window (otherwise it is computed over the
+    whole drive, as np.interp then depends on the search order)."""
+    if s_hit.size > 1 and not np.all(s_hit[1:] > s_hit[:-1]):
+        full = np.interp(sc_sh, s_hit, oc) - d
+
+        def vp_of(i, j):
+            return full[i:j]
+    else:
+        def vp_of(i, j):
+            return np.interp(sc_sh[i:j], s_hit, oc) - d[i:j]
+
+    hi, i0, seen = a, -1, 0.0
+    while hi > 0:
+        lo = max(0, hi - block)
+        vp = vp_of(lo, hi)
+        vis = (vp >= vlo[lo:hi]) & (vp <= vhi[lo:hi]) & ~((vp > blind_lo[lo:hi]) & (vp < blind_hi[lo:hi]))
+        i0, seen, ended = _back_start(sc_sh, vis, hi, die_m, lo, i0 if i0 >= 0 else a, seen)
+        if ended:
+            break
+        hi = lo
+        block *= 2
+    if i0 < 0:
+        i0 = a
+    if i0 < a:
+        lo_s = min(lo_s, sc_sh[i0] - ext_m)
+    w0 = min(i0, a, int(np.searchsorted(s_mono, lo_s, side="left")))
+    w1 = max(b, int(np.searchsorted(s_mono, hi_s, side="right")))
+    return w0, lo_s, vp_of(w0, w1)
 
 
 def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: float = 0.35,
@@ -267,20 +312,17 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         hi_i = a + (conf_idx[-1] if conf_idx.size else xi[-1] - a)
         hi_s = max(s_hit[-1], sc_sh[hi_i]) + ext_m
         lo_s = s_hit[0] - ext_m
-        c_all = np.interp(sc_sh, s_hit, oc)
-        vp = c_all - d
         # before its first hit the line persists backwards too, while the
-        # scanner could not have seen it (same rule as forwards)
-        vis = (vp >= vlo) & (vp <= vhi) & ~((vp > blind_lo) & (vp < blind_hi))
-        i0 = _back_start(sc_sh, vis, a, die_m)
-        if i0 < a:
-            lo_s = min(lo_s, sc_sh[i0] - ext_m)
+        # scanner could not have seen it (same rule as forwards); it is
         # drawn ext_m beyond its first and last hits even where the tracker's
         # life of it ends sooner (a line lost and started again by another
-        # track, which extends it in stage two, leaves no gap between them)
-        w0 = min(i0, a, int(np.searchsorted(s_mono, lo_s, side="left")))
-        w1 = max(b, int(np.searchsorted(s_mono, hi_s, side="right")))
-        vals = np.where((sc_sh[w0:w1] >= lo_s) & (sc_sh[w0:w1] <= hi_s), vp[w0:w1], np.nan)
+        # track, which extends it in stage two, leaves no gap between them).
+        # Only over that window of the drive (a survey hour has hundreds of
+        # segments and ~10^5 cross-sections)
+        w0, lo_s, vp = _drawn_window(sc_sh, s_mono, s_hit, oc, d, vlo, vhi, blind_lo, blind_hi, a, b,
+                                     lo_s, hi_s, ext_m, die_m)
+        w1 = w0 + vp.size
+        vals = np.where((sc_sh[w0:w1] >= lo_s) & (sc_sh[w0:w1] <= hi_s), vp, np.nan)
         # held as its window of cross-sections (NaN outside it): a survey
         # hour has ~10^5 cross-sections and hundreds of line segments
         f = np.flatnonzero(np.isfinite(vals))
