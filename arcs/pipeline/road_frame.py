@@ -63,11 +63,12 @@ def _bundle(segs, c_scan, c_v, sc_sh, d0, *, knot_m: float = 1.0, sigma_v_m: flo
     d0k = np.interp(s_knot, s, d0)
     prior = _prior_bands(n_k, 1.0 / (sigma_acc * knot_m ** 2) ** 2, _EPS)
     order = _chainage_order(kh, gid, n_k, J)
+    pattern = _joint_pattern(kh, gid, n_k, J, order)
     ww = np.full(v.size, 1.0 / sigma_v_m ** 2)
     c_pri = np.asarray(group_median(v + d0[xi], gid)[1])   # a weak prior on each line's offset
     for it in range(iters):
         ab, rhs, b_val, C, b_c = _normal_parts(prior, kh, wh, gid, ww, v, d0k, c_pri, n_k, J)
-        dk, c = _joint_solve(ab, rhs, kh, gid, b_val, C, b_c, order)
+        dk, c = _joint_solve(ab, rhs, kh, gid, b_val, C, b_c, order, pattern)
         d_h = (1 - wh) * dk[kh] + wh * dk[kh + 1]
         res = v - c[gid] + d_h
         scale = max(1.4826 * float(np.median(np.abs(res))), 0.25 * sigma_v_m)
@@ -130,31 +131,57 @@ def _chainage_order(kh, gid, n_k, J):
     return pos
 
 
-def _joint_matrix(ab, kh, gid, b_val, C, order):
-    """The joint normal matrix of ``(d, c)`` (symmetric, positive definite),
-    rows and columns at positions ``order``, as CSC."""
-    from scipy.sparse import csc_matrix
-
-    n_k, J = ab.shape[1], C.size
+def _joint_pattern(kh, gid, n_k, J, order):
+    """Where every term of the joint normal matrix goes, fixed over the
+    reweighting: (term -> stored entry, CSC row indices, CSC column
+    pointers, the inverse of ``order``).  The terms, in the order
+    :func:`_joint_values` gives their values: the band of ``A`` (diagonal,
+    then the first and second off-diagonals both ways), ``-B`` both ways
+    (two knots per hit), the diagonal ``C``; rows and columns at positions
+    ``order``."""
     k = np.arange(n_k)
     rk = np.r_[k, k[:-1], k[:-2]]
     ck = np.r_[k, k[1:], k[2:]]
-    vk = np.r_[ab[0], ab[1, :-1], ab[2, :-2]]
     rb = np.r_[kh, kh + 1]
     cb = n_k + np.r_[gid, gid]
+    N = n_k + J
     rows = order[np.r_[rk, ck[n_k:], rb, cb, n_k + np.arange(J)]]
     cols = order[np.r_[ck, rk[n_k:], cb, rb, n_k + np.arange(J)]]
-    vals = np.r_[vk, vk[n_k:], -b_val, -b_val, C]
-    return csc_matrix((vals, (rows, cols)), shape=(n_k + J, n_k + J))
+    key, term = np.unique(cols * N + rows, return_inverse=True)     # column-major: CSC order
+    indptr = np.r_[0, np.cumsum(np.bincount(key // N, minlength=N))]
+    return term, (key % N).astype(np.int32), indptr.astype(np.int32), np.argsort(order)
 
 
-def _joint_solve(ab, rhs, kh, gid, b_val, C, b_c, order):
+def _joint_values(ab, b_val, C):
+    """The terms' values, in :func:`_joint_pattern`'s order."""
+    n_k = ab.shape[1]
+    vk = np.r_[ab[0], ab[1, :-1], ab[2, :-2]]
+    return np.r_[vk, vk[n_k:], -b_val, -b_val, C]
+
+
+def _joint_matrix(ab, kh, gid, b_val, C, order, pattern=None):
+    """The joint normal matrix of ``(d, c)`` (symmetric, positive definite),
+    rows and columns at positions ``order``, as CSC (``pattern`` from
+    :func:`_joint_pattern`, computed when not given)."""
+    from scipy.sparse import csc_matrix
+
+    n_k, J = ab.shape[1], C.size
+    if pattern is None:
+        pattern = _joint_pattern(kh, gid, n_k, J, order)
+    term, indices, indptr, _ = pattern
+    data = np.bincount(term, _joint_values(ab, b_val, C), minlength=indices.size)
+    return csc_matrix((data, indices, indptr), shape=(n_k + J, n_k + J))
+
+
+def _joint_solve(ab, rhs, kh, gid, b_val, C, b_c, order, pattern=None):
     """Solve ``[[A, -B], [-B^T, C]] (d, c) = (rhs, b_c)`` by one sparse
     factorisation in the chainage order (no pivoting away from the
     diagonal: the matrix is symmetric positive definite)."""
     n_k = ab.shape[1]
-    lu = _factor(_joint_matrix(ab, kh, gid, b_val, C, order))
-    x = lu.solve(np.r_[rhs, b_c][np.argsort(order)])[order]
+    if pattern is None:
+        pattern = _joint_pattern(kh, gid, n_k, C.size, order)
+    lu = _factor(_joint_matrix(ab, kh, gid, b_val, C, order, pattern))
+    x = lu.solve(np.r_[rhs, b_c][pattern[3]])[order]
     return x[:n_k], x[n_k:]
 
 

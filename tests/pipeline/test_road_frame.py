@@ -69,7 +69,7 @@ def test_sparse_joint_solve_is_the_schur_solution():
     orig = rf._joint_solve
 
     def both(*args):
-        captured.append((orig(*args), _schur_solve(*args)))
+        captured.append((orig(*args), _schur_solve(*args[:8])))
         return captured[-1][0]
 
     rf._joint_solve = both
