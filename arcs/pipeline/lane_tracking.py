@@ -355,11 +355,7 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
             q += 1
         acc.append(line)
     acc = [a for a in acc if np.isfinite(a[2]).sum() >= 2]
-    L = max(len(acc), 1)
-    M = np.full((n, L), np.nan)
-    for k, (_, w0, vals, _ev) in enumerate(acc):
-        M[w0:w0 + vals.size, k] = vals
-    M = -np.sort(-M, axis=1)          # NaN last, left (largest v) first
+    M = _lines_per_row(n, [(w0, vals) for _, w0, vals, _ev in acc])
     # borders: the outermost lines; the road edge only where no line is seen
     # on that side of the vehicle (an endless verge has no edge to find)
     with np.errstate(invalid="ignore"):
@@ -425,6 +421,29 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     lm.source = src
     lm.d = dhist
     return lm
+
+
+def _lines_per_row(n, windows):
+    """(n, w) offsets of the lines at every cross-section, left (largest)
+    first, NaN after: ``windows`` are (w0, vals) with NaN where a line is
+    not drawn; ``w`` is the most lines at any cross-section (at least 1).
+
+    Gathered as (row, value) pairs, not one column per line over the whole
+    drive (an hour accepts hundreds of line segments, a cross-section
+    crosses a few): the rows hold what sorting that (n, lines) table
+    would, its all-NaN columns left out."""
+    if windows:
+        rows = np.concatenate([w0 + np.flatnonzero(np.isfinite(v)) for w0, v in windows])
+        vals = np.concatenate([v[np.isfinite(v)] for _, v in windows])
+    else:
+        rows, vals = np.zeros(0, np.int64), np.zeros(0)
+    o = np.lexsort((-vals, rows))          # by row, then largest first
+    rows, vals = rows[o], vals[o]
+    cnt = np.bincount(rows, minlength=n)
+    rank = np.arange(rows.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    M = np.full((n, max(int(cnt.max(initial=0)), 1)), np.nan)
+    M[rows, rank] = vals
+    return M
 
 
 @njit(cache=True)

@@ -48,3 +48,29 @@ def test_drawn_window_is_the_whole_drive_computation(case):
         assert w0 < 12100
     if case == "seen-before":
         assert w0 > a - 400
+
+
+def test_lines_per_row_is_the_sorted_table_without_its_empty_columns():
+    """Many line windows over a drive, overlapping a few at a time, with
+    gaps (NaN) inside them: every cross-section's lines, largest first,
+    as sorting the (cross-sections x lines) table gives them."""
+    rng = np.random.default_rng(8)
+    n = 5000
+    windows = []
+    for _ in range(300):
+        w0 = int(rng.integers(0, n - 10))
+        vals = rng.uniform(-8, 8) + 0.01 * rng.standard_normal(int(rng.integers(2, min(400, n - w0))))
+        vals[rng.random(vals.size) < 0.2] = np.nan
+        windows.append((w0, vals))
+    windows.append((100, np.full(50, 1.25)))            # two lines at the same place: a tie
+    windows.append((120, np.full(50, 1.25)))
+    table = np.full((n, len(windows)), np.nan)
+    for k, (w0, vals) in enumerate(windows):
+        table[w0:w0 + vals.size, k] = vals
+    table = -np.sort(-table, axis=1)
+    w = int(np.max(np.sum(np.isfinite(table), axis=1)))
+    M = lt._lines_per_row(n, windows)
+    assert M.shape == (n, w) and w < len(windows) // 10
+    assert np.array_equal(M, table[:, :w], equal_nan=True)
+    assert np.all(np.isnan(table[:, w:]))
+    assert lt._lines_per_row(n, []).shape == (n, 1)
