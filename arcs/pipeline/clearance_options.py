@@ -62,6 +62,8 @@ DEFAULTS = dict(
     thin_window_m=1.0,        # along (each way) where the lowest part's scans are counted
     thin_band_k=3.0,          # ... points within this many sigma (+1 cm) of the minimum
     thin_margin_m=0.05,
+    thin_short_scans=3,       # a structure over a lane crossed by no more profile scans than
+                              # this (a gantry beam): a sign panel on it may lie between them
     thin_narrow_m=0.3,        # a thin part this narrow across (a hanging pole) comes in rows:
                               # one like it may hang elsewhere across its own lane
     posted_match_m=150.0,

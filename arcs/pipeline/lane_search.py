@@ -28,7 +28,7 @@ from arcs.pipeline import road as _road
 from arcs.pipeline.clearance_options import _opt
 from arcs.pipeline.cross_check import cross_check
 from arcs.pipeline.lane_trust import lane_trust
-from arcs.pipeline.thin_parts import lowest_scans
+from arcs.pipeline.thin_parts import lane_scans, lowest_scans
 from arcs.pipeline.underside import _near
 
 
@@ -353,6 +353,7 @@ class LaneSearch:
                         min_sensor=name, min_sh_m=float(ov["sh"][i]), min_v_m=float(ov["v"][i]),
                         min_h_m=float(ov["h"][i]), min_underside_h_m=float(clr) + hr_i,
                         min_scans=scans, min_width_m=widths,
+                        lane_scans=lane_scans(ln, ov, along, self.sensors, self._spacing),
                         min_road_top_h_m=self.road.top(ov["sh"][i], ln, hr_i))
         seen = self.road.seen(ov["sh"][i], ln)
         entry["road_seen"] = seen

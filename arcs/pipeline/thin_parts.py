@@ -8,6 +8,14 @@ part at its height over the highest road across the lane would leave less
 than its clearance, by more than ``thin_margin_m`` and 3 sigma, may hold
 one that fell between its scans: ``may_be_lower`` {lane, by_m}.
 
+A lane under a structure that the profile scanner crossed in no more
+than ``thin_short_scans`` scans (a gantry's beam, a barrier: under a
+metre along the road) is ``thin_minimum`` too, whatever hit its lowest
+point: what hangs from such a structure (a sign panel a few cm deep)
+lies between two of those scans as often as not, and nothing seen tells
+how low it hangs (``lane_scans``: per sensor, the scans that hit the
+lane's overhead points at all).
+
 Entry point: :func:`thin_parts` (after :func:`lowest_scans` per lane).
 """
 
@@ -17,7 +25,7 @@ import numpy as np
 
 from arcs.pipeline.clearance_options import _opt
 
-__all__ = ["thin_parts", "lowest_scans"]
+__all__ = ["thin_parts", "lowest_scans", "lane_scans"]
 
 
 
@@ -47,12 +55,32 @@ def lowest_scans(ln, ov, i, clr, hr_i, along, sensors, roles, spacing, o) -> tup
         low = (np.abs(sh - sh_i) <= o["thin_window_m"]) & (ov["hq"][idx] + shift <= clr + band)
         if not low.any():
             continue
-        sp = spacing.get(name) or 0.0
-        runs = np.sort(sh[low])
         v = ov["v"][idx[low]]
-        scans[name] = int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp > 0 else 1
+        scans[name] = _runs(sh[low], spacing.get(name))
         widths[name] = float(np.max(v) - np.min(v))
     return scans, widths
+
+
+def _runs(sh, sp) -> int:
+    """Scans among chainages ``sh``: runs more than half a scan spacing apart."""
+    runs = np.sort(sh)
+    return int(1 + np.count_nonzero(np.diff(runs) > 0.5 * sp)) if sp and sp > 0 else 1
+
+
+def lane_scans(ln, ov, along, sensors, spacing) -> dict:
+    """Per sensor with points over lane ln, how many of its scans hit the
+    lane's overhead points at all ({sensor: n}; runs along the road more
+    than half a scan spacing apart).  ``along``: per sensor index its
+    structure points (first item); ``spacing``: per sensor its scan spacing."""
+    out = {}
+    for k, name in enumerate(sensors):
+        if k not in along:
+            continue
+        pk = along[k][0]
+        sh = ov["sh"][pk[ov["lane"][pk] == ln]]
+        if sh.size:
+            out[name] = _runs(sh, spacing.get(name))
+    return out
 
 
 def thin_parts(lanes, lane_dets, spacing, sensors, roles, o) -> None:
@@ -73,7 +101,10 @@ def thin_parts(lanes, lane_dets, spacing, sensors, roles, o) -> None:
         sp_k = spacing.get(name)
         # seen over no more than one profile scan spacing along the road
         thin = sp_p is not None and (n == 1 or (n > 1 and sp_k is not None and n * sp_k <= 1.01 * sp_p))
-        if thin:
+        # the whole structure over the lane crossed by a few profile scans
+        prof_n = [m for s_, m in (ld.get("lane_scans") or {}).items() if roles.get(s_) != "detail"]
+        short = bool(prof_n) and max(prof_n) <= o["thin_short_scans"]
+        if thin or short:
             le["thin_minimum"] = True
         info.append((le, thin, ld["min_underside_h_m"], ld["min_road_top_h_m"], width <= o["thin_narrow_m"]))
     for le, _thin, _h, top, _narrow in info:

@@ -371,3 +371,19 @@ def test_an_edge_beam_seen_by_one_profile_scan_is_not_read_on_the_deck_beside_it
         assert err <= 3 * g["uncertainty_m"] + 0.001, (seed, g, t2)
         errs.append(err)
     assert max(np.abs(errs)) <= tol, errs
+
+
+@pytest.mark.parametrize("x1, short", [(55.7, True), (56.9, False)])
+def test_a_structure_crossed_by_a_few_profile_scans_says_its_minimum_is_thin(x1, short):
+    # a gantry's beam 0.7 m along the road at 20 m/s and 50 Hz: two profile
+    # scans cross it.  Its own lowest face is seen by both (no thin part of
+    # its own), but a sign panel a few cm deep hung from it would lie
+    # between them as often as not: every lane says thin_minimum.  A beam
+    # 1.9 m along (five scans) does not
+    sc = Scene(deck=(55.0, x1, 4.6), lane_change=(70, 110, -3.5), length_m=150, seed=0)
+    res, truth, _ = _run(sc)
+    got = _check_against_truth(res, truth)
+    for ln in got.values():
+        assert ln["min_scans"] >= 2
+        assert ("thin_minimum" in ln) is short
+        assert "may_be_lower" not in ln
