@@ -40,6 +40,10 @@ DEFAULTS = dict(
     calib_rad=dict(profile=0.0005, detail=0.0005),  # mounting angle, 1 sigma (x lateral lever)
     road_rad_s=0.8, road_rad_v=0.25,
     road_unseen_per_m=0.01,  # road height sigma per m from the nearest road point or wheel track
+    # the road under a lane's minimum with no scanned road point this near
+    # (the blind sector: wheel contacts in the ruts, a crown between them
+    # unseen): this much more road height sigma
+    road_blind_gap_m=0.3, road_blind_m=0.01,
     anchor_beyond_m=0.5,     # scanned road this far beyond the road's border does not anchor the blind sector
     min_fit_pts=3,
     support_m=0.06,          # 3D radius in which a lone low point needs 2 neighbours

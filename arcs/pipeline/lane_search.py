@@ -324,6 +324,7 @@ class LaneSearch:
                                      0.5 * abs(clr_refit - clr)))
                 clr = clr_refit
         hr_i = float(self.road.at(ov["sh"][i:i + 1], ov["v"][i:i + 1])[0][0])
+        unc = float(np.hypot(unc, self._blind_road_unc(ov, i)))
         along = {k2: self._sensor_points(k2, groups, ov) for k2 in range(len(self.sensors))
                  if groups.lane_sensor(ln, k2).size}
         scans, widths = lowest_scans(ln, ov, i, clr, hr_i, along, self.sensors, self.roles, self._spacing, o)
@@ -365,6 +366,18 @@ class LaneSearch:
             entry["boundary_inferred"] = True
         lane_trust(entry, ln, r, lm, o, bool(getattr(self.session, "road", None)), self.unseen_sides or ())
         return entry, lane_det, seen
+
+    def _blind_road_unc(self, ov, i) -> float:
+        """The road's unseen shape under point i (m, 1 sigma): where no
+        scanned road point lies within road_blind_gap_m (the blind sector
+        under the vehicle), the road there comes from the wheel contacts,
+        which ride in the ruts, and from across the sector: a crown's crest
+        or the ruts' rims between them are higher than that and nothing
+        seen tells by how much (road_blind_m); 0 over scanned road."""
+        o = self.o
+        tree = getattr(self.road, "seen_tree", None)
+        gap = float(tree.query([[ov["sh"][i], ov["v"][i]]])[0][0]) if tree is not None else np.inf
+        return float(o["road_blind_m"]) if gap > o["road_blind_gap_m"] else 0.0
 
     def _unc(self, role, se_fit, se_road, gap, lever_v):
         o = self.o

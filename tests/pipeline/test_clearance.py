@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from arcs.pipeline.clearance import Analyser, write_details
+from arcs.pipeline.clearance_options import DEFAULTS
 from arcs.session import Posted
 from tests.pipeline.clearance_eval import Scene, fake_session, slice_clouds, synthetic_survey
 
@@ -387,3 +388,18 @@ def test_a_structure_crossed_by_a_few_profile_scans_says_its_minimum_is_thin(x1,
         assert ln["min_scans"] >= 2
         assert ("thin_minimum" in ln) is short
         assert "may_be_lower" not in ln
+
+
+def test_a_minimum_over_road_the_profile_scanner_did_not_scan_carries_its_unseen_shape():
+    # lane 1's minimum lies at its right edge, between the vehicle's wheels:
+    # the profile scanner's blind sector, its road taken from the wheel
+    # contacts (in the ruts) and across the sector; a crown or the ruts'
+    # rims there would read it high, unseen.  Its sigma holds road_blind_m;
+    # lane 2's minimum, over scanned road, does not need it
+    sc = Scene(lane_change=(70, 110, -3.5), length_m=150, seed=0)
+    res, truth, _ = _run(sc)
+    got = _check_against_truth(res, truth)
+    blind = DEFAULTS["road_blind_m"]
+    assert abs(got[1]["offset_from_left_border_m"] - 3.5) < 0.2
+    assert got[1]["uncertainty_m"] >= blind
+    assert got[2]["uncertainty_m"] < blind
