@@ -634,7 +634,7 @@ COVERED_BY = {
     "sim error": None,             # not the pipeline's
     "structure missed": (),
     "invented structure": (),
-    "wrong kind": (),
+    "wrong kind": ("kind_doubt",),
     "wrong lane count": ("lane_count_doubt",),
     "lane missing": ("lane_count_doubt",),
     "invented lane": ("lane_count_doubt",),
@@ -713,9 +713,11 @@ def classify(truth_meta, results, rows, lane_err):
             s_classes.append("invented lane")
         s_said = ["lane_count_doubt"] if fs.get("lane_count_doubt") else []
         s_doubt = "; ".join(fs.get("lane_count_doubt") or [])
+        k_said = ["kind_doubt"] if fs.get("kind_doubt") else []
         if s_classes:
-            out.append(dict(base, lane=None, cls=s_classes[0], classes=s_classes, said=s_said,
-                            silent=silent_classes(s_classes, s_said), doubt=s_doubt,
+            out.append(dict(base, lane=None, cls=s_classes[0], classes=s_classes, said=s_said + k_said,
+                            silent=silent_classes(s_classes, s_said + k_said),
+                            doubt="; ".join(x for x in (s_doubt, fs.get("kind_doubt")) if x),
                             detail=f"found {fs['kind']} with {n_found} lane(s); true {n_true}"))
         for r in srows:
             tl = next(x for x in ts["lanes"] if x["lane"] == r["lane"])

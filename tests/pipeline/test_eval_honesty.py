@@ -11,11 +11,11 @@ META = {"structures": [{"id": 1, "kind": "bridge", "name": "bridge 1", "start_ch
                                   {"lane": 2, "lane_from_m": 3.5, "lane_to_m": 7.0}]}]}
 
 
-def _case(lane_count_doubt=None, **lane):
+def _case(lane_count_doubt=None, kind="bridge", kind_doubt=None, **lane):
     fl = dict(lane=1, clearance_m=4.0, uncertainty_m=0.01, chainage_m=15.0, offset_from_left_border_m=1.5,
               boundary_inferred=True, **lane)
-    res = {"structures": [{"id": 1, "kind": "bridge", "start_chainage_m": 10.0, "end_chainage_m": 20.0,
-                           "lanes": [fl], "lane_count_doubt": lane_count_doubt}]}
+    res = {"structures": [{"id": 1, "kind": kind, "start_chainage_m": 10.0, "end_chainage_m": 20.0,
+                           "lanes": [fl], "lane_count_doubt": lane_count_doubt, "kind_doubt": kind_doubt}]}
     rows = [dict(structure=1, lane=1, true_scanned=4.5, err=-0.5, unc=0.01, ch_tied_err=0.0, off_tied_err=0.0,
                  dense_err=-0.5, real_err=-0.5, extra_lanes=[]),
             dict(structure=1, lane=2, true_scanned=4.6, extra_lanes=[])]
@@ -62,3 +62,16 @@ def test_old_records_tabulate_with_what_they_said():
     assert cols["wronglane"][7] == "1"                        # silent
     assert cols["thinpart"][6] == "0"
     assert "flags:" not in text
+
+
+def test_a_wrong_kind_is_reported_by_the_kind_doubt_only():
+    # a tunnel said for the bridge: silent without kind_doubt; with it
+    # reported, and the kind's doubt covers neither the lane count nor a lane
+    (f,) = [x for x in _case(kind="tunnel") if x["lane"] is None]
+    assert f["classes"][0] == "wrong kind" and "wrong kind" in f["silent"]
+    why = "walls from the ground to the ceiling on both sides over 65 % of its length: it may be a bridge"
+    fails = _case(kind="tunnel", kind_doubt=why)
+    (f,) = [x for x in fails if x["lane"] is None]
+    assert "kind_doubt" in f["said"] and f["silent"] == ["wrong lane count"] and why in f["doubt"]
+    assert next(x for x in fails if x["lane"] == 1)["silent"] == ["error"]
+    assert silent_classes(["wrong kind"], ["lane_count_doubt"]) == ["wrong kind"]
