@@ -485,6 +485,8 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
         if count_doubt:
             cautions.append(f"{name} (structure {sid}): lane count not fixed: {'; '.join(count_doubt)}. "
                             "Lanes of the road may be missing from its table or lie elsewhere than shown")
+        if s.get("kind_doubt"):
+            cautions.append(f"{name} (structure {sid}): kind not fixed: {s['kind_doubt']}")
         for ln in lanes:
             if ln.get("trusted") is False:
                 cautions.append(f"{name} (structure {sid}): lane {int(ln['lane'])} is not trusted and is "
@@ -523,6 +525,7 @@ def build_context(survey, options: ReportOptions, *, medium: str) -> dict:
             }
             lane_rows.append(lrow)
         row = {"id": sid, "name": name, "kind": str(s.get("kind", "")),
+               "kind_doubt": str(s["kind_doubt"]) if s.get("kind_doubt") else "",
                "start": units.dist(_fnum(s["start_chainage_m"])),
                "end": units.dist(_fnum(s["end_chainage_m"])),
                "length": units.dist(_fnum(s["end_chainage_m"]) - _fnum(s["start_chainage_m"])

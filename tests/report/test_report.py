@@ -242,6 +242,33 @@ def test_lane_count_doubt_is_shown_by_the_structure(tmp_path):
         assert "Lane count not fixed" not in second[:second.index("</section>")]
 
 
+def test_kind_doubt_is_shown_by_the_structure_kind(tmp_path):
+    # results.json kind_doubt: the evidence admits another kind; the report
+    # says so in the cautions, next to the kind in the lane table and in the
+    # structure's heading, and not for the other structures
+    out = make_output(tmp_path, with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    why = ("walls from the ground to the ceiling on both sides over 45 % of its length: a tunnel "
+           "needs 60 %; reported as a bridge")
+    res["structures"][0]["kind_doubt"] = why
+    for st in res["structures"][1:]:
+        st["kind_doubt"] = None
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    assert f"(structure 1): kind not fixed: {why}" in _alerts(html)
+    table = html[html.index('id="structure-table"'):]
+    table = table[:table.index("</table>")]
+    assert table.count("kind doubtful") == 1
+    first = html[html.index('id="structure-1"'):]
+    first = first[:first.index("</section>")]
+    assert "(doubtful)</span></h2>" in first
+    assert "Kind not fixed</strong>: " + why in first
+    if len(res["structures"]) > 1:
+        second = html[html.index(f'id="structure-{res["structures"][1]["id"]}"'):]
+        assert "Kind not fixed" not in second[:second.index("</section>")]
+
+
 def test_structure_coverage_is_stated(tmp_path):
     # how far apart each scanner's scans were along the structure (field
     # fact: a thin object can fall between two scans)
