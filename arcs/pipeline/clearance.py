@@ -516,7 +516,8 @@ class Analyser(LaneSearch, Underside):
         nl = lm.n_lanes[rows]
         n_lanes = int(np.max(nl)) if nl.size else groups.top_lane()
         entry = dict(id=sid, kind=st["kind"], start_chainage_m=round(s0, 3),
-                     end_chainage_m=round(s1, 3), lanes=[])
+                     end_chainage_m=round(s1, 3), lanes=[], kind_doubt=st.get("kind_doubt"),
+                     kind_evidence=st.get("kind_evidence"))
         det = dict(id=sid, kind=st["kind"], start_chainage_m=s0, end_chainage_m=s1, lanes=[],
                    sensors=list(self.sensors))
         # each scanner's scans over the structure, and its scan spacing

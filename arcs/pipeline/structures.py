@@ -46,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["find_structures", "find_structures_binned", "Occupancy", "DEFAULTS"]
+__all__ = ["find_structures", "find_structures_binned", "kind_doubt", "Occupancy", "DEFAULTS"]
 
 DEFAULTS = dict(
     bin_m=0.25,          # chainage bin of the occupancy
@@ -57,6 +57,9 @@ DEFAULTS = dict(
     tunnel_min_m=40.0,
     bridge_min_m=4.0,
     barrier_max_m=4.9,
+    beam_margin_m=0.3,   # a short structure's beam this far above barrier_max_m: a gantry's
+    panel_min_m=1.5,     # below a short structure's beam, a run of cells this wide hanging: a sign panel
+    column_below_m=3.0,  # a short structure's lateral cell lower than this: a column, not what hangs
     arch_m=0.35,         # underside rising this much from the sides to the middle: a vault
     span_min_m=2.0,      # a structure reaches this far across the lanes (less: street furniture)
     part_gap_m=1.5,      # a part of a run this far from the rest may be street furniture beside it
@@ -66,6 +69,10 @@ DEFAULTS = dict(
     wall_fill=0.8,       # fraction of those bands holding points
     wall_min_pts=2,      # points in a band (per block and side) to fill it
     wall_frac=0.6,       # a tunnel: blocks walled on each side, and blocks with a ceiling
+    doubt_walled_frac=0.3,     # kind_doubt: a long bridge walled on both sides over this much
+    doubt_walled_margin=0.1,   # ... a tunnel walled over less than wall_frac + this
+    doubt_beam_m=0.35,   # ... an overhead whose beam hangs less than this above barrier_max_m
+    doubt_top_m=0.3,     # ... a barrier with a beam this far above barrier_max_m over part of the width
 )
 
 
@@ -453,14 +460,77 @@ def find_structures_binned(occ: Occupancy, opts: dict | None = None):
             kind = "tunnel"
         elif length >= o["bridge_min_m"]:
             kind = "bridge"
-        elif low < o["barrier_max_m"]:
-            kind = "barrier"
         else:
-            kind = "overhead"
+            kind = None
+        ev = dict(length_m=round(length, 2), span_m=round(float(span), 2))
+        if fr:
+            ev.update({f"walled_{k}": round(v, 2) for k, v in fr.items()})
+        if kind is None:
+            mw = (wb >= a - 1) & (wb <= e + 1)
+            if rvb.size and mv.any():
+                mw &= (wc >= int(rvc[mv].min())) & (wc <= int(rvc[mv].max()))
+            beam, hang, top, panel = _hanging(wc[mw], wcnt[mw], wh[mw], o["column_below_m"], occ.v_bin_m)
+            if beam is None:
+                beam = top = low
+            ev.update(beam_m=round(beam, 2), top_m=round(top, 2), lowest_m=round(low, 2),
+                      hanging_m=round(hang, 2), panel_m=round(panel, 2))
+            # a beam well above the line is a gantry's (sign panels hang
+            # under it): the beam tells the kind; a barrier's poles or
+            # chains hang from a lower beam: their bottoms do
+            height = beam if beam >= o["barrier_max_m"] + o["beam_margin_m"] else beam - hang
+            ev["height_m"] = round(height, 2)
+            kind = "barrier" if height < o["barrier_max_m"] else "overhead"
         out.append(dict(start_chainage_m=st, end_chainage_m=en, kind=kind, vaulted=bool(arched),
                         walled=walled, wall_frac=fr, span_m=float(span), n_points=n_pts,
-                        lowest_raw_m=low))
+                        lowest_raw_m=low, kind_evidence=ev, kind_doubt=kind_doubt(kind, ev, o)))
     return out
+
+
+_NAMES = {"tunnel": "a tunnel", "bridge": "a bridge", "barrier": "a barrier", "overhead": "an overhead structure"}
+
+
+def kind_doubt(kind: str, ev: dict, opts: dict | None = None) -> str | None:
+    """Why the evidence ``ev`` (a structure's ``kind_evidence``) admits
+    another kind than ``kind``: one sentence, or None when it does not.
+
+    - a long deck reported a bridge with walls on both sides over part of
+      its length (``doubt_walled_frac`` .. ``wall_frac``): a tunnel whose
+      walls the scanner saw only in part;
+    - a tunnel whose walls are only just enough (below ``wall_frac`` +
+      ``doubt_walled_margin``);
+    - a short structure reported overhead whose beam hangs within
+      ``doubt_beam_m`` above ``barrier_max_m``: a height-limit portal or APB
+      is as likely;
+    - one reported a barrier with a beam above ``barrier_max_m`` over part
+      of the width (``top_m``, lower things under the rest): a gantry's sign
+      panels under its beam."""
+    o = dict(DEFAULTS)
+    o.update(opts or {})
+    lim = o["barrier_max_m"]
+    walls = [ev[k] for k in ("walled_left", "walled_right") if k in ev]
+    if kind in ("tunnel", "bridge") and walls:
+        w = min(walls)
+        wtxt = f"walls from the ground to the ceiling on both sides over {100 * w:.0f} % of its length"
+        if kind == "bridge" and ev.get("length_m", 0.0) >= o["tunnel_min_m"] \
+                and o["doubt_walled_frac"] <= w < o["wall_frac"]:
+            return (f"{wtxt}: a tunnel needs {100 * o['wall_frac']:.0f} % (walls beyond the scanner's "
+                    f"reach or hidden by traffic are not seen); reported as a bridge")
+        if kind == "tunnel" and w < o["wall_frac"] + o["doubt_walled_margin"]:
+            return f"{wtxt}, just over the {100 * o['wall_frac']:.0f} % a tunnel needs: it may be a bridge"
+        return None
+    beam, top, height = ev.get("beam_m"), ev.get("top_m"), ev.get("height_m", ev.get("beam_m"))
+    if kind == "overhead" and height is not None and height < lim + o["doubt_beam_m"]:
+        return (f"its underside is at {height:.2f} m over most of the lanes, within {o['doubt_beam_m']:.2f} m "
+                f"of the {lim:.2f} m that parts {_NAMES['barrier']} from {_NAMES['overhead']}: "
+                f"a height-limit portal is as likely; reported as {_NAMES['overhead']}")
+    if kind == "barrier" and top is not None and top >= lim + o["doubt_top_m"]:
+        return (f"its underside is at {beam:.2f} m over most of the lanes but {top:.2f} m over part of them: "
+                f"sign panels under a gantry's beam, or a barrier; reported as {_NAMES['barrier']}")
+    panel, low = ev.get("panel_m"), (beam - ev["hanging_m"]) if "hanging_m" in ev and beam is not None else None
+    if kind == "overhead" and panel is not None and low < lim and panel < o["panel_min_m"]:
+        return (f"narrow things (poles, chains: at most {panel:.1f} m wide) hang to {low:.2f} m under a beam at "
+                f"{beam:.2f} m: a barrier's, or a gantry's; reported as {_NAMES['overhead']}")
+    return None
 
 
 def _trim_furniture(occ_bins, a, e, cells, v_bin_m, bin_m, o):
@@ -554,6 +624,40 @@ def _wall_fractions(rb, rcnt, rh, side, seen, a, bin_m, occ, o):
         wall = filled[blocks] >= o["wall_fill"] * need[blocks]
         fr["left" if k > 0 else "right"] = float(wall.mean())
     return fr
+
+
+def _hanging(c, cnt, h, column_below_m, v_bin_m: float = 0.5, lowered_m: float = 0.1, min_pts: int = 2):
+    """A short structure's beam and what hangs from it, from its (0.5 m
+    lateral cell, count, lowest h) cells across the lanes: (the beam's
+    underside, how far the lowest thing hangs below it) in m.  The beam is
+    the upper quartile of the cells' lowest points (a sign panel or the
+    poles of an APB hang below it over part of the width); cells lower than
+    ``column_below_m`` are columns standing in the lanes, not the structure
+    over them; also the 90th percentile (the beam where a gantry's panels
+    hang under most of it) and the width of the widest run of neighbouring
+    cells more than ``lowered_m`` below the beam (a sign panel; the poles
+    of an APB are narrow and apart).  (None, 0.0, None, 0.0) without such
+    cells."""
+    if c.size == 0:
+        return None, 0.0, None, 0.0
+    c0 = int(c.min())
+    n = int(c.max()) - c0 + 1
+    low = np.full(n, np.inf)
+    np.minimum.at(low, c - c0, h)
+    tot = np.bincount(c - c0, weights=cnt, minlength=n)
+    good = (tot >= min_pts) & np.isfinite(low) & (low >= column_below_m)
+    if not good.any():
+        return None, 0.0, None, 0.0
+    idx = np.flatnonzero(good)
+    prof = low[idx]
+    beam = float(np.percentile(prof, 75))
+    # the widest run of neighbouring cells hanging below the beam: a panel
+    lw = idx[prof < beam - lowered_m]
+    panel = 0.0
+    if lw.size:
+        cut = np.flatnonzero(np.diff(lw) > 1)
+        panel = float((np.r_[lw[cut], lw[-1]] - np.r_[lw[0], lw[cut + 1]] + 1).max() * v_bin_m)
+    return beam, float(beam - prof.min()), float(np.percentile(prof, 90)), panel
 
 
 def _vaulted_cells(c, cnt, h, arch_m, wall_below_m: float = 3.0):

@@ -340,3 +340,67 @@ def test_beside_mask_equals_selection_and_chunks_merge():
     assert n_cell[side == 1].sum() == np.count_nonzero(sel & lf)
     assert n_cell[side == -1].sum() == np.count_nonzero(sel & rt)
     assert n_cell[side == 0].sum() == np.count_nonzero(sel & on)
+
+
+def _short(parts):
+    """Short structures over the road, scanned every 0.1 m (a profile scan
+    at a crawl): ("deck", ...) parts as in :func:`_survey`."""
+    return _kinds(parts, step=0.1, scan_pts=60)
+
+
+def test_a_gantry_is_told_by_its_beam_not_by_the_panels_under_it():
+    """A gantry's beam at 5.6 m with sign panels hanging to 4.7 m under two
+    lanes of three, and a column standing in the lanes' edge (lowest point
+    2.5 m), is an overhead structure: the old rule took the lowest point (a
+    barrier).  An APB's beam at 4.6 m with poles to 4.3 m is a barrier."""
+    gantry = [("deck", 100.0, 100.8, 5.6, -5.0, 5.0), ("deck", 99.9, 100.0, 4.7, -4.0, 1.0),
+              ("deck", 100.2, 100.5, 2.5, 4.5, 5.0)]
+    (st,) = _short(gantry)
+    assert st["kind"] == "overhead", st["kind_evidence"]
+    ev = st["kind_evidence"]
+    assert abs(ev["beam_m"] - 5.6) < 0.05 and ev["lowest_m"] < 2.6 and 0.8 < ev["hanging_m"] < 1.0
+    assert st["kind_doubt"] is None
+    apb = [("deck", 100.0, 100.4, 4.6, -5.0, 5.0)] + [("deck", 100.1, 100.3, 4.3, x, x + 0.1)
+                                                      for x in np.arange(-4.5, 4.6, 1.0)]
+    (st,) = _short(apb)
+    assert st["kind"] == "barrier" and st["kind_doubt"] is None, st["kind_evidence"]
+    # a beam above the line with poles 8 cm wide every 0.6 m hanging to
+    # 4.45 m under it: the poles' bottoms are the barrier's height
+    apb = [("deck", 100.0, 100.4, 4.95, -5.0, 5.0)] + [("deck", 100.1, 100.3, 4.45, x, x + 0.08)
+                                                       for x in np.arange(-4.2, 4.3, 0.6)]
+    (st,) = _short(apb)
+    assert st["kind"] == "barrier" and st["kind_doubt"] is None, st["kind_evidence"]
+
+
+def test_kind_doubt_near_the_line_between_kinds():
+    """A plain beam 0.1 m above the barrier/overhead line is reported
+    overhead with a doubt (a height-limit portal is as likely); a beam
+    at 4.6 m with a higher part over a sixth of the width (a gantry whose
+    panels hang under most of it) is reported a barrier with a doubt."""
+    (st,) = _short([("deck", 100.0, 100.5, 5.0, -5.0, 5.0)])
+    assert st["kind"] == "overhead" and "height-limit portal" in st["kind_doubt"]
+    (st,) = _short([("deck", 100.0, 100.5, 5.9, 3.5, 5.0), ("deck", 99.9, 100.0, 4.6, -5.0, 3.5)])
+    assert st["kind"] == "barrier" and "gantry" in st["kind_doubt"], st["kind_evidence"]
+    (st,) = _short([("deck", 100.0, 100.5, 6.0, -5.0, 5.0)])
+    assert st["kind"] == "overhead" and st["kind_doubt"] is None
+
+
+def test_kind_doubt_of_a_long_deck_walled_over_part_of_it():
+    """A 60 m deck walled on both sides over 27 m of its 60 is a bridge
+    (a tunnel needs 60 %) with a doubt naming the fraction; walled over all
+    of it, a tunnel without doubt; on piers, a bridge without doubt."""
+    from arcs.pipeline.structures import kind_doubt
+
+    deck = [("deck", 100.0, 160.0, 5.5, -5.5, 5.5), ("verge", 90.0, 170.0)]
+    part = [("wall", 100.0, 127.0, side, 1.0, 5.5) for side in (1, -1)]
+    (st,) = _kinds(deck + part)
+    assert st["kind"] == "bridge"
+    assert "over 46 % of its length: a tunnel needs 60 %" in st["kind_doubt"]
+    assert 0.44 <= st["kind_evidence"]["walled_left"] <= 0.47
+    full = [("wall", 100.0, 160.0, side, 1.0, 5.5) for side in (1, -1)]
+    (st,) = _kinds(deck + full)
+    assert st["kind"] == "tunnel" and st["kind_doubt"] is None
+    piers = [("wall", x, x + 1.0, side, 1.5, 5.5) for x in (100.0, 120.0, 140.0, 159.0) for side in (1, -1)]
+    (st,) = _kinds(deck + piers)
+    assert st["kind"] == "bridge" and st["kind_doubt"] is None
+    assert kind_doubt("tunnel", dict(length_m=80.0, walled_left=0.65, walled_right=0.9)).startswith("walls")
