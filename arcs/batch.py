@@ -141,7 +141,7 @@ _CSV_FIELDS = ["session", "session_dir", "structure", "kind", "name", "start_cha
                # trusted and why not, the sensors missing there, the structure's
                # clearance from its trusted lanes, and whether the session is partial
                "trusted", "doubt", "without", "measured_clearance_m", "partial",
-               "lane_count_doubt"]
+               "lane_count_doubt", "kind_doubt"]
 
 
 def write_network_summary(out: Path, results: list[BatchResult]) -> None:
@@ -197,6 +197,7 @@ def write_network_summary(out: Path, results: list[BatchResult]) -> None:
                         "measured_clearance_m": "" if measured is None else measured,
                         "partial": info["partial"],
                         "lane_count_doubt": "; ".join(s.get("lane_count_doubt") or []),
+                        "kind_doubt": s.get("kind_doubt") or "",
                     })
             info["min_clearance_m"] = min(mins) if mins else None
         sessions.append(info)

@@ -109,6 +109,7 @@ def test_network_summary_lowest_is_from_trusted_lanes(tmp_path):
     rb = _results("s-b", [_lane(1, 4.90, False, "narrower than a lane", without=("lms4000",))], None,
                   partial=True, missing=("lms4000",))
     rb["structures"][0]["lane_count_doubt"] = ["3.4 m of road right of lane 1 lies in no lane", "x"]
+    rb["structures"][0]["kind_doubt"] = "walls over 45 %: a tunnel needs 60 %"
     (b / "results.json").write_text(json.dumps(rb))
     write_network_summary(tmp_path, [BatchResult("in/a", str(a), True), BatchResult("in/b", str(b), True)])
     rows = list(csv.DictReader((tmp_path / "network_structures.csv").read_text().splitlines()))
@@ -119,6 +120,7 @@ def test_network_summary_lowest_is_from_trusted_lanes(tmp_path):
     assert [r["partial"] for r in rows] == ["False", "False", "True"]
     assert rows[2]["without"] == "lms4000"
     assert [r["lane_count_doubt"] for r in rows] == ["", "", "3.4 m of road right of lane 1 lies in no lane; x"]
+    assert [r["kind_doubt"] for r in rows] == ["", "", "walls over 45 %: a tunnel needs 60 %"]
     index = (tmp_path / "index.html").read_text()
     assert "<td class=n>5.100</td>" in index and "2.500" not in index
     assert "PARTIAL: without lms4000" in index
