@@ -57,9 +57,17 @@ def test_a_rounded_crown_reads_on_the_safe_side_with_the_spread_in_its_uncertain
 
 
 def test_a_plane_seen_on_both_sides_keeps_a_small_uncertainty():
+    """The shapes the data admit add little on a plane seen on both sides;
+    a minimum over road no scan saw also carries the unseen road's own
+    allowance (ruts' rims between the wheel contacts, road_blind_m), and
+    nothing more."""
+    from arcs.pipeline.clearance_options import DEFAULTS
+
+    blind = DEFAULTS["road_blind_m"]
     for got, t in _lanes(crossfall=-0.02):
         assert abs(got["clearance_m"] - t["clearance_m"]) <= 0.008, (t, got)
-        assert got["uncertainty_m"] < 0.01, (t, got)
+        u = got["uncertainty_m"]
+        assert u < 0.01 or (blind <= u + 5e-5 and u ** 2 - blind ** 2 < 0.01 ** 2), (t, got)
 
 
 def _obs(f, df, e_r=-2.3, e_l=2.3, half=0.75, tw=0.8, bounce=0.0):
