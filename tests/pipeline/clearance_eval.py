@@ -402,7 +402,8 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
     # found structures that overlap no true one (invented)
     lane_err = dict(structures_true=len(tr.structures), structures_found=len(found),
                     structures_invented=len([fs for fs in found if fs["id"] not in matched]))
-    if analysis is not None and "lane_chainage" in tr.arrays:
+    if analysis is not None and "lane_chainage" in tr.arrays and tr.arrays["lane_line_offsets"].shape[1]:
+        # (a road without a single painted line has no line offsets to compare)
         lc, lo = tr.arrays["lane_chainage"], tr.arrays["lane_line_offsets"]
         ch = analysis.lanes["chainage_m"]
         offs = analysis.lanes["offsets_m"]
@@ -604,6 +605,7 @@ OFF_TOL_M = 0.3
 FAILURE_CLASSES = {
     "crash": "the pipeline raised (no results)",
     "sim error": "the simulator raised (a generator defect, not the pipeline's)",
+    "eval error": "the evaluation raised comparing the results with the truth (its own defect)",
     "structure missed": "a true structure overlaps no reported one",
     "invented structure": "a reported structure overlaps no true one",
     "wrong kind": "found with another kind",
@@ -632,6 +634,7 @@ _LANE_SAYS = ("untrusted", "at_search_floor", "may_be_lower", "thin_minimum", "r
 COVERED_BY = {
     "crash": None,                 # loud: the pipeline raised
     "sim error": None,             # not the pipeline's
+    "eval error": None,            # not the pipeline's
     "structure missed": (),
     "invented structure": (),
     "wrong kind": ("kind_doubt",),
@@ -865,11 +868,12 @@ def _eval_seed(args):  # pragma: no cover - needs the simulator and the pipeline
         rows, lane_err = compare(sess, res, analysis)
         meta = _json.loads((sess / "truth.json").read_text())
         rec["failures"] = classify(meta, res, rows, lane_err)
-        for r in rows:
-            r["_sess"] = f"random-{seed}"
-        rec["rows"], rec["lane_err"] = rows, lane_err
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    except Exception as err:  # noqa: BLE001 - the evaluation's own fault, one seed's
+        return _aborted(rec, "eval error", err, tmp)
+    for r in rows:
+        r["_sess"] = f"random-{seed}"
+    rec["rows"], rec["lane_err"] = rows, lane_err
+    shutil.rmtree(tmp, ignore_errors=True)
     return rec
 
 
