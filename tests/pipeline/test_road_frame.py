@@ -87,16 +87,22 @@ def test_sparse_joint_solve_is_the_schur_solution():
     assert np.max(np.abs(d - d_true - off)) < 0.03
 
 
-@pytest.mark.parametrize("weights", ["ones", "random"])
-def test_joint_solve_matches_schur_on_random_weights(weights):
-    rng = np.random.default_rng(2)
-    segs, c_scan, c_v, sh, d0, _ = _drive(800.0, seed=9)
+def _hits_on_knots(length_m, seed):
+    """A synthetic drive's line hits on 1 m knots: segments, hit values,
+    hit indices, segment of each hit, knots, each hit's knot and weight."""
+    segs, c_scan, c_v, sh, _d0, _ = _drive(length_m, seed=seed)
     hk = np.concatenate([h for *_, h in segs])
     gid = np.concatenate([np.full(h.size, k) for k, (*_, h) in enumerate(segs)])
     n_k = int(np.floor(sh[-1] - sh[0])) + 2
     u = sh - sh[0]
     kx = np.minimum(np.floor(u).astype(np.int64), n_k - 2)
-    kh, wh = kx[c_scan[hk]], (u - kx)[c_scan[hk]]
+    return segs, c_v, hk, gid, n_k, kx[c_scan[hk]], (u - kx)[c_scan[hk]]
+
+
+@pytest.mark.parametrize("weights", ["ones", "random"])
+def test_joint_solve_matches_schur_on_random_weights(weights):
+    rng = np.random.default_rng(2)
+    segs, c_v, hk, gid, n_k, kh, wh = _hits_on_knots(800.0, seed=9)
     ww = np.full(hk.size, 2500.0) if weights == "ones" else 2500.0 * rng.random(hk.size) * (
         rng.random(hk.size) > 0.1)
     prior = rf._prior_bands(n_k, 1e8, rf._EPS)
@@ -115,13 +121,7 @@ def test_joint_solve_matches_schur_on_random_weights(weights):
 
 
 def _factor_nnz(length_m):
-    segs, c_scan, c_v, sh, d0, _ = _drive(length_m, seed=1)
-    hk = np.concatenate([h for *_, h in segs])
-    gid = np.concatenate([np.full(h.size, k) for k, (*_, h) in enumerate(segs)])
-    n_k = int(np.floor(sh[-1] - sh[0])) + 2
-    u = sh - sh[0]
-    kx = np.minimum(np.floor(u).astype(np.int64), n_k - 2)
-    kh, wh = kx[c_scan[hk]], (u - kx)[c_scan[hk]]
+    segs, c_v, hk, gid, n_k, kh, wh = _hits_on_knots(length_m, seed=1)
     prior = rf._prior_bands(n_k, 1e8, rf._EPS)
     ab, rhs, b_val, C, b_c = rf._normal_parts(prior, kh, wh, gid, np.full(hk.size, 2500.0),
                                               c_v[hk], np.zeros(n_k), np.zeros(len(segs)), n_k,

@@ -19,6 +19,28 @@ def _alerts(html: str) -> str:
     return html[html.index('id="alerts"'):html.index('id="summary"')]
 
 
+def _with_doubt(tmp_path, field, why):
+    """The report of a sample output whose first structure says ``field``
+    (``why``) and whose others do not: (html, the structure table, the
+    first structure's section, the second's or None)."""
+    out = make_output(tmp_path, with_session=False)
+    res = json.loads((out / "results.json").read_text())
+    res["structures"][0][field] = why
+    for st in res["structures"][1:]:
+        st[field] = None
+    (out / "results.json").write_text(json.dumps(res))
+    write_report(out, ReportOptions(pdf=False, render_3d=False))
+    html = (out / "report.html").read_text(encoding="utf-8")
+    table = html[html.index('id="structure-table"'):]
+
+    def section(sid):
+        part = html[html.index(f'id="structure-{sid}"'):]
+        return part[:part.index("</section>")]
+
+    second = section(res["structures"][1]["id"]) if len(res["structures"]) > 1 else None
+    return html, table[:table.index("</table>")], section(res["structures"][0]["id"]), second
+
+
 def test_html_is_self_contained(rendered):
     html = (rendered / "report.html").read_text(encoding="utf-8")
     # nothing fetched: no external src/href, no <link>, no script src
@@ -219,54 +241,28 @@ def test_lane_count_doubt_is_shown_by_the_structure(tmp_path):
     # results.json lane_count_doubt: the number of lanes is not fixed by the
     # data; the report says so in the cautions, under the structure's rows
     # of the lane table and in the structure's section, and not elsewhere
-    out = make_output(tmp_path, with_session=False)
-    res = json.loads((out / "results.json").read_text())
     why = ("3.4 m of road right of lane 2 lies in no lane: no painted line, road edge or wall ends "
            "lane 2 there (its right boundary is placed at the lane width)")
-    res["structures"][0]["lane_count_doubt"] = [why]
-    for st in res["structures"][1:]:
-        st["lane_count_doubt"] = None
-    (out / "results.json").write_text(json.dumps(res))
-    write_report(out, ReportOptions(pdf=False, render_3d=False))
-    html = (out / "report.html").read_text(encoding="utf-8")
-    top = _alerts(html)
-    assert f"(structure 1): lane count not fixed: {why}" in top
-    table = html[html.index('id="structure-table"'):]
-    table = table[:table.index("</table>")]
+    html, table, first, second = _with_doubt(tmp_path, "lane_count_doubt", [why])
+    assert f"(structure 1): lane count not fixed: {why}" in _alerts(html)
     assert table.count("Lane count not fixed") == 1
     assert f'<tr class="doubt"><td colspan="14">Lane count not fixed: {why}.</td></tr>' in table
-    first = html[html.index('id="structure-1"'):]
-    assert "Lane count not fixed</strong>: " + why in first[:first.index("</section>")]
-    if len(res["structures"]) > 1:
-        second = html[html.index(f'id="structure-{res["structures"][1]["id"]}"'):]
-        assert "Lane count not fixed" not in second[:second.index("</section>")]
+    assert "Lane count not fixed</strong>: " + why in first
+    assert second is None or "Lane count not fixed" not in second
 
 
 def test_kind_doubt_is_shown_by_the_structure_kind(tmp_path):
     # results.json kind_doubt: the evidence admits another kind; the report
     # says so in the cautions, next to the kind in the lane table and in the
     # structure's heading, and not for the other structures
-    out = make_output(tmp_path, with_session=False)
-    res = json.loads((out / "results.json").read_text())
     why = ("walls from the ground to the ceiling on both sides over 45 % of its length: a tunnel "
            "needs 60 %; reported as a bridge")
-    res["structures"][0]["kind_doubt"] = why
-    for st in res["structures"][1:]:
-        st["kind_doubt"] = None
-    (out / "results.json").write_text(json.dumps(res))
-    write_report(out, ReportOptions(pdf=False, render_3d=False))
-    html = (out / "report.html").read_text(encoding="utf-8")
+    html, table, first, second = _with_doubt(tmp_path, "kind_doubt", why)
     assert f"(structure 1): kind not fixed: {why}" in _alerts(html)
-    table = html[html.index('id="structure-table"'):]
-    table = table[:table.index("</table>")]
     assert table.count("kind doubtful") == 1
-    first = html[html.index('id="structure-1"'):]
-    first = first[:first.index("</section>")]
     assert "(doubtful)</span></h2>" in first
     assert "Kind not fixed</strong>: " + why in first
-    if len(res["structures"]) > 1:
-        second = html[html.index(f'id="structure-{res["structures"][1]["id"]}"'):]
-        assert "Kind not fixed" not in second[:second.index("</section>")]
+    assert second is None or "Kind not fixed" not in second
 
 
 def test_structure_coverage_is_stated(tmp_path):
