@@ -7,8 +7,10 @@ both outermost boundaries are ended by something seen (a painted line, the
 scanned road's edge, a wall beside the road) and the lanes between them are
 about a lane wide; it is not where the road goes on beyond a boundary that
 was only placed at the lane width, where a side of the road is never seen,
-where a lane is as wide as two, or where the count changes under the
-structure.  :func:`lane_count_doubt` says which of these hold (one plain
+where a lane is as wide as two, where the count rests on separators
+never seen (more of them in a row than the blind sector under the vehicle
+hides, or splitting the space between two seen boundaries into lanes wider
+than the painted ones), or where the count changes under the structure.  :func:`lane_count_doubt` says which of these hold (one plain
 sentence each), or None.
 
 Entry point: :func:`lane_count_doubt` (the structure's ``lane_count_doubt``).
@@ -16,11 +18,16 @@ Entry point: :func:`lane_count_doubt` (the structure's ``lane_count_doubt``).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
-from arcs.pipeline.lane_model import SRC_FACTS, SRC_LINE, SRC_WALL, SRC_WIDTH
+from arcs.pipeline.lane_model import SRC_EDGE, SRC_FACTS, SRC_LINE, SRC_WALL, SRC_WIDTH
 
-__all__ = ["lane_count_doubt", "side_facts"]
+__all__ = ["lane_count_doubt", "side_facts", "unseen_separators"]
+
+# boundaries something was seen at (a painted line, the road's edge, a wall)
+_SEEN = (SRC_LINE, SRC_EDGE, SRC_WALL)
 
 
 def _median(x) -> float:
@@ -76,6 +83,51 @@ def side_facts(lm, road_left, road_right, rows) -> dict:
         out[side] = dict(source=_mode(s), beyond_m=_median(beyond),
                          wall=bool(np.mean(walled) >= 0.5),
                          wall_m=_median(sign * (wall - b)) if walled.any() else None)
+    return out
+
+
+def unseen_separators(lm, rows) -> dict:
+    """The separators placed at the lane width (never seen) between two
+    seen boundaries (painted line, road edge, wall) over cross-sections
+    ``rows``: ``run`` per cross-section the most of them in a row (0 where
+    none); ``excess`` per cross-section how much wider (m) the lanes they
+    split a space into are than the median lane between two painted lines
+    of the same cross-section (0 where none, or no such lane); ``lanes``
+    per cross-section the 1-based first and last lane of the widest run."""
+    B = np.asarray(lm.bounds, float)[rows]
+    S = np.asarray(lm.source)[rows]
+    n, m = B.shape if B.ndim == 2 else (0, 0)
+    out = dict(run=np.zeros(n, int), excess=np.zeros(n), lanes=np.zeros((n, 2), int))
+    if n == 0 or m < 3:
+        return out
+    fin = np.isfinite(B)
+    seen = fin & np.isin(S, _SEEN)
+    hid = fin & (S == SRC_WIDTH)
+    col = np.arange(m)
+    # per column the previous and the next seen boundary (-1 / m where none)
+    prev = np.maximum.accumulate(np.where(seen, col, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(seen, col, m)[:, ::-1], axis=1)[:, ::-1]
+    i = np.arange(n)[:, None]
+    inside = hid & (prev >= 0) & (nxt < m)
+    # every boundary between the two seen ones is placed at the lane width
+    nh = np.cumsum(hid, axis=1)
+    pc, qc = np.clip(prev, 0, m - 1), np.clip(nxt, 0, m - 1)
+    run = np.where(inside, qc - pc - 1, 0)
+    inside &= (nh[i, qc] - nh[i, pc]) == run
+    run = np.where(inside, run, 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gap = np.where(inside, (B[i, pc] - B[i, qc]) / np.maximum(qc - pc, 1), np.nan)
+        lane_w = B[:, :-1] - B[:, 1:]
+        painted = (S[:, :-1] == SRC_LINE) & (S[:, 1:] == SRC_LINE) & fin[:, :-1] & fin[:, 1:]
+        pw = np.where(painted, lane_w, np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            wp = np.nanmedian(pw, axis=1) if pw.shape[1] else np.full(n, np.nan)
+        ex = np.nanmax(np.where(np.isfinite(gap), gap - wp[:, None], -np.inf), axis=1)
+    out["run"] = run.max(axis=1)
+    out["excess"] = np.where(np.isfinite(ex), np.maximum(ex, 0.0), 0.0)
+    j = np.argmax(run, axis=1)
+    out["lanes"] = np.c_[pc[np.arange(n), j] + 1, qc[np.arange(n), j]]
     return out
 
 
@@ -160,8 +212,34 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
                        "two lanes, or a lane and the road beside it")
         elif w < float(o["min_lane_m"]):
             why.append(f"lane {k} is {w:.1f} m wide: narrower than a lane")
+    why += _unseen_separator_doubts(lm, rows, dW)
     other = {k: v for k, v in f["counts"].items() if k != nl}
     if other and sum(other.values()) > 0.1:
         seen = ", ".join(str(k) for k in sorted(f["counts"]))
         why.append(f"the lane count changes under the structure ({seen} lanes)")
     return why or None
+
+
+def _unseen_separator_doubts(lm, rows, dW) -> list[str]:
+    """The lane count's doubts from separators never seen (see
+    :func:`lane_count_doubt`)."""
+    u = unseen_separators(lm, rows)
+    why = []
+    if u["run"].size == 0:
+        return why
+    many = u["run"] >= 2
+    if np.mean(many) >= 0.5:
+        k = int(np.median(u["run"][many]))
+        a, b = (int(v) for v in np.median(u["lanes"][many], axis=0))
+        why.append(f"lanes {a}-{b} are split by {k} separators in a row that were never seen "
+                   "(placed at the lane width): the blind sector under the vehicle hides one line, "
+                   "not several; the road there may hold another number of lanes")
+    ex = float(np.median(u["excess"]))
+    if ex > dW:
+        one = (u["run"] >= 1) & (u["excess"] > dW)
+        a, b = (int(v) for v in np.median(u["lanes"][one], axis=0)) if one.any() else (0, 0)
+        why.append(f"lanes {a}-{b}, split by separators never seen (placed at the lane width), are "
+                   f"{ex:.2f} m wider than the lanes between painted lines: the space between the "
+                   "lines beside them may hold road beyond an unseen edge line, or one of those "
+                   "lines is none")
+    return why

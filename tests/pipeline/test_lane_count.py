@@ -74,6 +74,41 @@ def test_a_lane_as_wide_as_several_is_a_doubt():
     assert why == "lane 1 is 2.2 m wide: narrower than a lane"
 
 
+def test_one_separator_never_seen_between_painted_lines_is_no_doubt():
+    # the line the vehicle drives over, hidden in the blind sector under it
+    lm = _model([5.25, 1.75, -1.75], [SRC_LINE, SRC_WIDTH, SRC_LINE])
+    assert _doubt(lm) is None
+
+
+def test_separators_never_seen_in_a_row_are_a_doubt():
+    # two separators between two painted lines placed at the lane width:
+    # the blind sector hides one line, not two (random seeds 41289, 68293,
+    # 78608: three lanes found where two are painted)
+    lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_LINE, SRC_WIDTH, SRC_WIDTH, SRC_LINE])
+    (why,) = _doubt(lm)
+    assert why.startswith("lanes 1-3 are split by 2 separators in a row that were never seen")
+    # the same between a road edge and a wall
+    lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_EDGE, SRC_WIDTH, SRC_WIDTH, SRC_WALL])
+    assert "2 separators in a row" in _doubt(lm)[0]
+    # on less than half of the structure: no doubt
+    lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_LINE, SRC_WIDTH, SRC_WIDTH, SRC_LINE])
+    lm.source[20:] = SRC_LINE
+    assert _doubt(lm) is None
+
+
+def test_lanes_split_wider_than_the_painted_ones_are_a_doubt():
+    # a space between two lines split at the lane width into lanes 0.7 m
+    # wider than the painted lane beside them (random seed 5505: an edge
+    # line not seen, a line that is none beyond it)
+    lm = _model([5.0, 1.3, -2.4, -5.4], [SRC_LINE, SRC_WIDTH, SRC_LINE, SRC_LINE])
+    (why,) = _doubt(lm)
+    assert why.startswith("lanes 1-2, split by separators never seen (placed at the lane width), "
+                          "are 0.70 m wider than the lanes between painted lines")
+    # 0.3 m wider (lanes of a road differ so much): no doubt
+    lm = _model([4.6, 1.1, -2.4, -5.6], [SRC_LINE, SRC_WIDTH, SRC_LINE, SRC_LINE])
+    assert _doubt(lm) is None
+
+
 def test_a_lane_count_changing_under_the_structure_is_a_doubt():
     lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_LINE] * 4)
     lm.bounds[:20, 3] = np.nan
