@@ -26,6 +26,10 @@ from arcs.pipeline.lane_model import SRC_EDGE, SRC_FACTS, SRC_LINE, SRC_WALL, SR
 
 __all__ = ["lane_count_doubt", "side_facts", "unseen_separators"]
 
+# an outermost painted line seen on less of its length than this (the share
+# of the cross-sections in view holding it) is broken: dashed or faded
+BROKEN_LINE = 0.5
+
 # boundaries something was seen at (a painted line, the road's edge, a wall)
 _SEEN = (SRC_LINE, SRC_EDGE, SRC_WALL)
 
@@ -48,8 +52,9 @@ def side_facts(lm, road_left, road_right, rows) -> dict:
     """What ends the road at either side over the cross-sections ``rows``:
     per side (``left`` / ``right``) the outermost boundary's source (the
     most frequent), the metres of road seen beyond it (median; up to the
-    wall beside the road where one stands there) and whether a wall stands
-    there; with ``n_lanes`` (the most frequent count), ``counts`` (the
+    wall beside the road where one stands there), whether a wall stands
+    there and (``support``) the share of its length a painted line there
+    was seen on (median; NaN where it is no painted line); with ``n_lanes`` (the most frequent count), ``counts`` (the
     counts seen and their fractions) and ``widths`` (median width per lane)."""
     B = np.asarray(lm.bounds, float)[rows]
     src = np.asarray(lm.source)[rows]
@@ -81,6 +86,7 @@ def side_facts(lm, road_left, road_right, rows) -> dict:
         with np.errstate(invalid="ignore"):
             beyond = np.maximum(sign * (end - b), 0.0)
         out[side] = dict(source=_mode(s), beyond_m=_median(beyond),
+                         support=_median(_line_support(lm, rows, ok, b, s)),
                          wall=bool(np.mean(walled) >= 0.5),
                          wall_m=_median(sign * (wall - b)) if walled.any() else None)
     return out
@@ -131,6 +137,23 @@ def unseen_separators(lm, rows) -> dict:
     return out
 
 
+def _line_support(lm, rows, ok, b, src):
+    """Per cross-section the share of the painted line at ``b`` seen near
+    it (``lm.line_support``; NaN where ``b`` is no painted line or the
+    model has no shares)."""
+    sup = getattr(lm, "line_support", None)
+    if sup is None:
+        return np.full(b.shape, np.nan)
+    M = np.asarray(lm.lines, float)[rows][ok]
+    L = np.asarray(sup, float)[rows][ok]
+    with np.errstate(invalid="ignore"):
+        d = np.abs(M - b[:, None])
+    d = np.where(np.isfinite(d), d, np.inf)
+    j = np.argmin(d, axis=1)
+    i = np.arange(b.size)
+    return np.where((d[i, j] < 1e-6) & (src == SRC_LINE), L[i, j], np.nan)
+
+
 def _walls(lm, side, rows, ok):
     """Per cross-section the innermost thing beside the road on ``side``
     (the nearer of the persistent and the local one; NaN where none)."""
@@ -157,7 +180,11 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
     sides the scanner's mounting never sees; ``facts``: the session's road facts set the lanes (their own doubt is
     ``road_facts_doubt``).
 
-    Reasons: the road seen beyond an outermost boundary that no painted
+    Reasons: more road than a lane needs (``min_lane_m``) seen beyond an
+    outermost painted line seen on less than half of its length
+    (``BROKEN_LINE``): an edge line is drawn solid, a separator dashed, so
+    a broken outermost line is as likely a separator with a lane beyond it
+    whose edge line is faded (random seeds 36409, 88161, 95256); the road seen beyond an outermost boundary that no painted
     line, road edge or wall fixes (a boundary at the lane width) is wider
     than ``min_lane_m`` (room for a lane); a side of the road never seen; a
     lane wider than two lanes (``2 lane_width_m + lane_delta_m``) between
@@ -194,9 +221,15 @@ def lane_count_doubt(lm, road_left, road_right, rows, o, unseen=(), facts: bool 
                        f"{side} of {edge} are not surveyed")
             continue
         src = sf["source"]
+        beyond = sf["beyond_m"]
+        sup = sf.get("support", float("nan"))
+        if src == SRC_LINE and np.isfinite(beyond) and beyond > room and sup < BROKEN_LINE:
+            why.append(f"{beyond:.1f} m of road {side} of {edge} lies in no lane, beyond a painted line "
+                       f"seen on {100 * sup:.0f} % of its length: a lane separator's dashes as much as "
+                       "an edge line, the road beyond it may hold a lane")
+            continue
         if src in (SRC_LINE, SRC_WALL, SRC_FACTS):
             continue
-        beyond = sf["beyond_m"]
         if src == SRC_WIDTH and np.isfinite(beyond) and beyond > room:
             why.append(f"{beyond:.1f} m of road {side} of {edge} lies in no lane: no painted line, "
                        f"road edge or wall ends {edge} there (its {side} boundary is placed at the "

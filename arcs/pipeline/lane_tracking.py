@@ -356,6 +356,12 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
         acc.append(line)
     acc = [a for a in acc if np.isfinite(a[2]).sum() >= 2]
     M = _lines_per_row(n, [(w0, vals) for _, w0, vals, _ev in acc])
+    # per line and cross-section the share of the cross-sections in view
+    # within +-15 m of chainage holding a candidate on it (a solid line
+    # near 1, a dashed separator its dash share): beside M
+    Lsup = _lines_per_row(n, [(w0, vals) for _, w0, vals, _ev in acc],
+                          extra=[_support_share(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blind_lo,
+                                                blind_hi) for _, w0, vals, _ev in acc])
     # borders: the outermost lines; the road edge only where no line is seen
     # on that side of the vehicle (an endless verge has no edge to find)
     with np.errstate(invalid="ignore"):
@@ -418,15 +424,45 @@ def track_lines(sc_sh, vis_lo, vis_hi, blind_lo, blind_hi, cand, *, gate_m: floa
     wm = max(int(np.max(np.sum(np.isfinite(M), axis=1), initial=0)), 1)
     B, src, M = B[:, :wb].copy(), src[:, :wb].copy(), M[:, :wm].copy()
     lm = LaneModel(sc_sh, B, M, le, re)
+    lm.line_support = Lsup[:, :wm].copy()
     lm.source = src
     lm.d = dhist
     return lm
 
 
-def _lines_per_row(n, windows):
+def _support_share(w0, vals, c_scan, c_v, s_mono, vlo, vhi, blo, bhi, *, tol_m: float = 0.08,
+                   win_m: float = 15.0):
+    """Per cross-section of a drawn line (window from ``w0``, offsets
+    ``vals``) the share of its cross-sections in view within +-``win_m``
+    of chainage that hold a candidate within ``tol_m`` of it (NaN where
+    none is in view)."""
+    n = vals.size
+    ka, kb = np.searchsorted(c_scan, [w0, w0 + n])
+    cx = c_scan[ka:kb] - w0
+    with np.errstate(invalid="ignore"):
+        on = np.abs(c_v[ka:kb] - vals[cx]) <= tol_m
+    hit = np.zeros(n, bool)
+    hit[cx[on]] = True
+    x = slice(w0, w0 + n)
+    with np.errstate(invalid="ignore"):
+        view = (np.isfinite(vals) & (vals >= vlo[x] + 0.1) & (vals <= vhi[x] - 0.1)
+                & ~((vals > blo[x] - 0.1) & (vals < bhi[x] + 0.1)))
+    hit &= view
+    s = s_mono[x]
+    lo = np.searchsorted(s, s - win_m, side="left")
+    hi = np.searchsorted(s, s + win_m, side="right")
+    cv, ch = np.r_[0, np.cumsum(view)], np.r_[0, np.cumsum(hit)]
+    nv = cv[hi] - cv[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(nv > 0, (ch[hi] - ch[lo]) / np.maximum(nv, 1), np.nan)
+
+
+def _lines_per_row(n, windows, extra=None):
     """(n, w) offsets of the lines at every cross-section, left (largest)
     first, NaN after: ``windows`` are (w0, vals) with NaN where a line is
     not drawn; ``w`` is the most lines at any cross-section (at least 1).
+    With ``extra`` (one array per window, the window's shape) its values
+    take the places of the lines' offsets.
 
     Gathered as (row, value) pairs, not one column per line over the whole
     drive (an hour accepts hundreds of line segments, a cross-section
@@ -435,14 +471,17 @@ def _lines_per_row(n, windows):
     if windows:
         rows = np.concatenate([w0 + np.flatnonzero(np.isfinite(v)) for w0, v in windows])
         vals = np.concatenate([v[np.isfinite(v)] for _, v in windows])
+        xv = (np.concatenate([e[np.isfinite(v)] for (_, v), e in zip(windows, extra, strict=True)])
+              if extra is not None else vals)
     else:
         rows, vals = np.zeros(0, np.int64), np.zeros(0)
+        xv = vals
     o = np.lexsort((-vals, rows))          # by row, then largest first
-    rows, vals = rows[o], vals[o]
+    rows, xv = rows[o], xv[o]
     cnt = np.bincount(rows, minlength=n)
     rank = np.arange(rows.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
     M = np.full((n, max(int(cnt.max(initial=0)), 1)), np.nan)
-    M[rows, rank] = vals
+    M[rows, rank] = xv
     return M
 
 

@@ -109,6 +109,21 @@ def test_lanes_split_wider_than_the_painted_ones_are_a_doubt():
     assert _doubt(lm) is None
 
 
+def test_road_beyond_a_broken_outermost_line_is_a_doubt():
+    # the right outermost line seen on 30 % of its length (dashes: a
+    # separator whose edge line beyond is faded, random seeds 36409, 88161,
+    # 95256) with 4.25 m of road beyond it
+    lm = _model([5.25, 1.75, -1.75], [SRC_LINE] * 3)
+    lm.line_support = np.where(np.isfinite(lm.lines), 1.0, np.nan)
+    assert _doubt(lm, left=5.4, right=-6.0) is None          # a solid edge line
+    lm.line_support[:, 2] = 0.3
+    (why,) = _doubt(lm, left=5.4, right=-6.0)
+    assert why.startswith("4.2 m of road right of lane 2 lies in no lane, beyond a painted line "
+                          "seen on 30 % of its length")
+    # no room for a lane beyond it (a shoulder): no doubt
+    assert _doubt(lm, left=5.4, right=-3.5) is None
+
+
 def test_a_lane_count_changing_under_the_structure_is_a_doubt():
     lm = _model([5.25, 1.75, -1.75, -5.25], [SRC_LINE] * 4)
     lm.bounds[:20, 3] = np.nan

@@ -191,6 +191,29 @@ def test_a_faded_dashed_separator_stays_a_line_at_any_speed(spacing_m):
     assert not lm.inferred.any()
 
 
+def test_the_lane_model_keeps_the_share_of_each_line_seen():
+    """A solid line found in every cross-section in view holds a share near
+    1, a separator of 3 m dashes every 12 m about a quarter
+    (``LaneModel.line_support``, beside ``lines``)."""
+    rng = np.random.default_rng(4)
+    sh = np.arange(0.0, 400.0, 0.2)
+    n = sh.size
+    on = np.mod(sh, 12.0) < 3.0
+    scans, vs = [], []
+    for u_line, dashed in ((0.0, False), (3.5, True), (7.0, False)):
+        det = on if dashed else np.ones(n, bool)
+        scans.append(np.nonzero(det)[0])
+        vs.append(5.25 - u_line + rng.normal(0, 0.01, int(det.sum())))
+    lm = L.track_lines(sh, np.full(n, -15.0), np.full(n, 15.0), np.full(n, -1.4), np.full(n, 1.2),
+                       dict(scan=np.concatenate(scans), v=np.concatenate(vs)))
+    assert lm.line_support.shape == lm.lines.shape
+    mid = (sh > 30) & (sh < 370)
+    sup = lm.line_support[mid]
+    assert np.all(np.isnan(sup) == np.isnan(lm.lines[mid]))
+    assert np.median(sup[:, 0]) > 0.95 and np.median(sup[:, 2]) > 0.95
+    assert 0.15 < np.median(sup[:, 1]) < 0.4
+
+
 def test_medians_match_pandas():
     """The running and grouped medians the tracker uses give pandas' numbers."""
     import pandas as pd
