@@ -43,13 +43,19 @@ else:
         print(f"{s['id']:>3} {s['kind']:<9} {s['start_chainage_m']:>8.2f} {s['end_chainage_m']:>8.2f} "
               f"{l['lane']:>4} {l['clearance_m']:>8.3f} {l['uncertainty_m']:>7.3f} {l['chainage_m']:>8.2f} "
               f"{l['from_start_m']:>8.2f} {l['offset_from_left_border_m']:>7.2f}  {l['sensor']}"
-              + (f"  WITHOUT {','.join(l['without'])}" if l.get("without") else ""))
+              + (f"  WITHOUT {','.join(l['without'])}" if l.get("without") else "")
+              + ("  NOT TRUSTED: " + l.get("doubt", "") if l.get("trusted") is False else ""))
     for s, l in rows:
         m = l.get("may_be_lower")
         if m:
             where = "elsewhere across the lane" if m["lane"] == l["lane"] else f"seen in lane {m['lane']}"
             print(f"CHECK: structure {s['id']} lane {l['lane']} may be lower: a thin part like the one {where}, "
                   f"between the scans, would leave {l['clearance_m'] - m['by_m']:.3f} m ({m['by_m']:.3f} m less)")
+    for s in res.get("structures", []):
+        for why in s.get("lane_count_doubt") or []:
+            print(f"CHECK: structure {s['id']} lane count not fixed: {why}")
+        if s.get("kind_doubt"):
+            print(f"CHECK: structure {s['id']} kind not fixed: {s['kind_doubt']}")
     for s in res.get("structures", []):
         if s.get("below_posted"):
             print(f"WARNING: structure {s['id']} ({s.get('name', s['kind'])}) measures below its posted clearance")
