@@ -85,8 +85,8 @@ if sys.argv[4] == "cpu":
                                       if not k.startswith("__")})
     P.time.perf_counter = time.process_time
 _orig = P.process_session
-def _wrapped(session_dir, out_dir, options=None):
-    res = _orig(session_dir, out_dir, options)
+def _wrapped(session_dir, out_dir, options=None, **kw):   # kw: writers (arcs.survey passes the report)
+    res = _orig(session_dir, out_dir, options, **kw)
     with open(sys.argv[3], "w") as fh:
         json.dump({k: float(v) for k, v in res.timings.items()}, fh)
     return res
