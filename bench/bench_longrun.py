@@ -65,7 +65,8 @@ CACHE = ROOT / "build" / "bench"
 SEED = 1
 WARMUP_S = 20.0
 BASELINE_REV = "ce2638d"      # end of session 1 (before the issue-7 streaming and speed work)
-TARGET_RTF = 50.0
+TARGET_RTF = 100.0           # the default command on one core (issue 22); first bar 60x
+FIRST_BAR_RTF = 60.0
 # the report's and the models' stages (model.ply is written with --no-report too)
 REPORT_STAGES = {"report": "report", "pdf": "report", "las": "models", "model": "models"}
 TARGET_RSS_GB = 2.0
@@ -412,7 +413,8 @@ def run(quick: bool = False) -> None:
             continue
         rtf, rtf_cpu = d10 / now["wall_s"], d10 / now["cpu_s"]
         print(f"  real-time factor on the {d10:.0f} s drive, {name}: {rtf:.1f}x wall, {rtf_cpu:.1f}x per CPU "
-              f"second, on one core: {'meets' if rtf >= TARGET_RTF else 'MISSES'} the {TARGET_RTF:.0f}x target")
+              f"second, on one core: {'meets' if rtf >= TARGET_RTF else 'MISSES'} the {TARGET_RTF:.0f}x target"
+              f" ({'meets' if rtf >= FIRST_BAR_RTF else 'misses'} the first bar, {FIRST_BAR_RTF:.0f}x)")
     print("  (wall includes start-up; CPU time excludes waiting for a shared core)")
     print(f"  machine load (1-min average) at the end: {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} cores")
