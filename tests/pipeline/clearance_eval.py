@@ -333,14 +333,7 @@ def compare(session_dir, results, analysis=None, tie_m=0.005):
     found = results["structures"]
     matched = set()
     for ts in tr.structures:
-        # the found structure overlapping the true one
-        best = None
-        for fs in found:
-            ov = min(fs["end_chainage_m"], ts["end_chainage_m"]) - max(fs["start_chainage_m"],
-                                                                         ts["start_chainage_m"])
-            if ov > -1.0 and (best is None or ov > best[0]):
-                best = (ov, fs)
-        fs = best[1] if best else None
+        fs = _match(found, ts)          # the found structure overlapping the true one
         if fs:
             matched.add(fs["id"])
         lcd = fs.get("lane_count_doubt") if fs else None
@@ -668,6 +661,8 @@ def silent_classes(classes, said) -> list[str]:
 
 
 def _match(found, ts):
+    """The found structure overlapping true structure ``ts`` most (within
+    1 m of touching it), or None."""
     best = None
     for fs in found:
         ov = min(fs["end_chainage_m"], ts["end_chainage_m"]) - max(fs["start_chainage_m"],
